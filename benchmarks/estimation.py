@@ -1,0 +1,423 @@
+"""Active pose estimation in simulation: the paper's Tables I, III and IV.
+
+    python -m benchmarks.estimation [--methods fixed_view,random_nbv,entropy_nbv,assessor_nbv,activepose]
+        [--ablations] [--placements random,high_entropy] [--objects flange,keyed_shaft,bolt_plate,peg,<cad.stl>]
+        [--trials 25] [--seed 0] [--workers 2] [--assessor embedded|vlm] [--timing N] [--out DIR]
+
+A trial is one ``ActivePose/Estimation-v0`` episode (D435 noise on, NBV budget L = 3) of
+one (object, placement, seed); every method runs on the same seeds (paired: same placement,
+same first view, same depth noise, same candidate sampler seed). SR = the final pose within
+5 mm and 5 deg of the truth (plain pose error, as the env scores it); #NBV = executed NBV
+moves per trial. ``--ablations`` adds Table III's rows: lambda in {0.3, 0.9} (0 and 1 are
+Assessor-NBV and Entropy-NBV), and the embedded assessor trained on the 2+2 canonical
+exemplars only or on 2+2 random ones (with ``--assessor vlm``: the text-only prompt and
+random exemplars). ``--timing N`` measures Table IV on N ambiguous views per object in this
+process (no caching).
+
+Methods that see the same image compute the same estimate; a per-trial memo of the
+estimator (keyed by the image bytes) lets the methods of one trial share that work, so all
+methods of a trial run in the same worker. Each finished trial is appended to
+``<out>/estimation_trials.jsonl``; an interrupted run resumes without losing or repeating
+a trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import pathlib
+import time
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
+
+BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose"]
+ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random"]
+ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars"]
+LABELS = {
+    "fixed_view": "Fixed-View", "random_nbv": "Random-NBV", "entropy_nbv": "Entropy-NBV",
+    "assessor_nbv": "Assessor-NBV (lambda=0)", "activepose": "ActivePose (ours)",
+    "activepose_lam0.3": "ActivePose lambda=0.3", "activepose_lam0.9": "ActivePose lambda=0.9",
+    "activepose_ex_canonical": "ActivePose, embedded on 2+2 canonical exemplars",
+    "activepose_ex_random": "ActivePose, embedded on 2+2 random exemplars",
+    "activepose_text_only": "ActivePose, VLM text-only prompt",
+    "activepose_random_exemplars": "ActivePose, VLM random exemplars",
+}
+DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen"
+UNSEEN_PATH = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad" / "l_bracket_mm.stl"
+
+
+class MemoEstimator:
+    """A pose estimator that remembers its answers for identical images (one trial's worth)."""
+
+    def __init__(self, estimator):
+        self.estimator = estimator
+        self.config = getattr(estimator, "config", None)
+        self._memo: dict[bytes, Any] = {}
+        self.hits = self.misses = 0
+
+    def _key(self, obs) -> bytes:
+        h = hashlib.sha1()
+        h.update(np.ascontiguousarray(obs.depth).tobytes())
+        h.update(np.packbits(obs.mask).tobytes())
+        K = obs.intrinsics
+        h.update(np.array([K.width, K.height, K.fx, K.fy, K.cx, K.cy]).tobytes())
+        return h.digest()
+
+    def estimate(self, obs):
+        k = self._key(obs)
+        if k in self._memo:
+            self.hits += 1
+            return self._memo[k]
+        self.misses += 1
+        out = self.estimator.estimate(obs)
+        self._memo[k] = out
+        return out
+
+    def track(self, previous_pose, obs):
+        return self.estimator.track(previous_pose, obs)
+
+    def clear(self) -> None:
+        self._memo.clear()
+
+
+def resolve_objects(spec: str) -> list[str]:
+    """Object names/paths; ``unseen`` = a CAD file that is not in the library (written here)."""
+    out = []
+    for o in [s.strip() for s in spec.split(",") if s.strip()]:
+        if o == "unseen":
+            from .estimator import write_bracket
+
+            if not UNSEEN_PATH.is_file():
+                write_bracket(UNSEEN_PATH)
+            o = str(UNSEEN_PATH)
+        out.append(o)
+    return out
+
+
+def object_label(o: str) -> str:
+    return pathlib.Path(o).stem if ("/" in o or o.endswith((".stl", ".obj", ".ply"))) else o
+
+
+def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
+    """The assessor a method uses: embedded (default, or an exemplar ablation) or the VLM."""
+    from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
+
+    if kind == "embedded":
+        ex = {"activepose_ex_canonical": "canonical", "activepose_ex_random": "random"}.get(method, "all")
+        return EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(exemplars=ex))
+    if kind == "vlm":
+        from activepose_envs.perception.canonical import canonical_views
+        from policies.assessors.base import Exemplars
+        from policies.assessors.vlm import PromptVariant, VLMAssessor
+
+        cv = canonical_views(part, estimator)
+        ex = Exemplars(tuple(cv.crops[i] for i in cv.U), tuple(cv.crops[i] for i in cv.A))
+        order = np.argsort(cv.entropies)
+        half = len(order) // 2
+        pools = Exemplars(tuple(cv.crops[i] for i in order[:half]), tuple(cv.crops[i] for i in order[half:]))
+        variant = {"activepose_text_only": PromptVariant.TEXT_ONLY,
+                   "activepose_random_exemplars": PromptVariant.RANDOM_EXEMPLARS}.get(method, PromptVariant.EXEMPLARS)
+        return VLMAssessor(ex, variant=variant, random_pools=pools, seed=seed)
+    raise ValueError(f"--assessor must be 'embedded' or 'vlm', got {kind!r}")
+
+
+_CACHE: dict = {}
+
+
+def _setup(obj: str, placement: str, assessor_kind: str):
+    """Per worker process: the env, the shared (memoised) estimator, one agent per method."""
+    import gymnasium as gym
+
+    import activepose_envs  # noqa: F401
+    from activepose_envs.objects import resolve_object
+    from activepose_envs.perception import RenderCompareEstimator
+
+    key = (obj, placement, assessor_kind)
+    if key not in _CACHE:
+        part = resolve_object(obj)
+        env = gym.make("ActivePose/Estimation-v0", object=part, placement=placement)
+        est = MemoEstimator(RenderCompareEstimator(part))
+        _CACHE[key] = {"part": part, "env": env, "est": est, "agents": {}, "assessors": {}}
+    return _CACHE[key]
+
+
+def _agent(ctx: dict, method: str, assessor_kind: str):
+    from policies.estimation import make_agent
+
+    if method not in ctx["agents"]:
+        assessor = None
+        if method not in ("fixed_view",):
+            ak = method if method in ("activepose_ex_canonical", "activepose_ex_random", "activepose_text_only",
+                                      "activepose_random_exemplars") else "default"
+            if ak not in ctx["assessors"]:
+                ctx["assessors"][ak] = build_assessor(ctx["part"], ctx["est"].estimator, assessor_kind, method)
+            assessor = ctx["assessors"][ak]
+        base = "activepose" if method.startswith("activepose_") and "lam" not in method else method
+        ctx["agents"][method] = make_agent(base, ctx["part"], assessor=assessor, estimator=ctx["est"])
+    return ctx["agents"][method]
+
+
+def run_trial(job: dict) -> dict:
+    """All methods of one (object, placement, seed) trial, in this worker process."""
+    ctx = _setup(job["object"], job["placement"], job["assessor"])
+    ctx["est"].clear()
+    out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
+           "seed": job["seed"], "assessor": job["assessor"], "methods": {}}
+    for m in job["methods"]:
+        agent = _agent(ctx, m, job["assessor"])
+        t0 = time.perf_counter()
+        tr = agent.run(ctx["env"], seed=job["seed"])
+        info = tr.info
+        out["methods"][m] = {
+            "success": bool(info.get("is_success", False)),
+            "moves": tr.moves,
+            "rejected_moves": tr.rejected_moves,
+            "trans_mm": float(info["pose_error"]["trans_mm"]),
+            "rot_deg": float(info["pose_error"]["rot_deg"]),
+            "sym_rot_deg": float(info["pose_error"]["sym_rot_deg"]),
+            "views": [{"p_amb": v.p_amb, "H": v.entropy, "decision": v.decision,
+                       "chosen": v.chosen, "n_candidates": len(v.candidates),
+                       "chosen_S": (v.candidates[v.chosen].score if v.chosen is not None else None)}
+                      for v in tr.views],
+            "wall_s": time.perf_counter() - t0,
+        }
+    out["estimator_memo"] = {"hits": ctx["est"].hits, "misses": ctx["est"].misses}
+    return out
+
+
+# ----------------------------------------------------------------------------- Table IV
+def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str) -> list[dict]:
+    """Table IV components on ``n`` ambiguous first views per object (this process, no memo)."""
+    import gymnasium as gym
+
+    import activepose_envs  # noqa: F401
+    from activepose_envs.objects import resolve_object
+    from activepose_envs.perception import RenderCompareEstimator
+    from policies.estimation import ActivePoseAgent
+
+    rows = []
+    for obj in objects:
+        part = resolve_object(obj)
+        est = RenderCompareEstimator(part)
+        agent = ActivePoseAgent(part, build_assessor(part, est, assessor_kind, "activepose"), est)
+        env = gym.make("ActivePose/Estimation-v0", object=part, placement="high_entropy")
+        rec: dict[str, list[float]] = defaultdict(list)
+        s = seed
+        while len(rec["nbv_evaluation"]) < n and s < seed + 10 * n:
+            obs, info = env.reset(seed=s)
+            agent.reset(s)
+            s += 1
+            t0 = time.perf_counter()
+            action = agent.act(obs, info)
+            v = agent.trace.views[-1]
+            if v.decision != "move":
+                continue
+            tm = v.timings_ms
+            for k in ("estimate", "assess", "candidates", "imagine_renders", "imagined_estimates", "nbv_evaluation"):
+                rec[k].append(tm.get(k, float("nan")))
+            t1 = time.perf_counter()
+            obs, _, term, trunc, info = env.step(action)
+            t2 = time.perf_counter()
+            agent.observe_outcome(info)
+            agent.estimate_view(obs)
+            t3 = time.perf_counter()
+            rec["arm_motion_step"].append((t2 - t1) * 1e3)
+            rec["sim_motion_s"].append(float(info.get("motion", {}).get("duration_s", float("nan"))))
+            rec["nbv_cycle"].append((t3 - t0) * 1e3)
+        agent.close()
+        env.close()
+        rows.append({"object": object_label(obj), "n": len(rec["nbv_evaluation"]),
+                     **{k: float(np.median(v)) if v else float("nan") for k, v in rec.items()}})
+    return rows
+
+
+# ----------------------------------------------------------------------------- tables
+def _collect(records: list[dict], methods: list[str]) -> dict:
+    """(method, placement, object) -> list of per-trial results, deduplicated by seed."""
+    by: dict[tuple[str, str, str], dict[int, dict]] = defaultdict(dict)
+    for r in records:
+        for m, res in r["methods"].items():
+            if m in methods:
+                by[(m, r["placement"], r["object"])][r["seed"]] = res
+    return by
+
+
+def _sr_cell(rs: list[dict]) -> str:
+    if not rs:
+        return "-"
+    k = sum(r["success"] for r in rs)
+    return f"{100 * k / len(rs):.1f}"
+
+
+def _sr_ci(rs: list[dict]) -> str:
+    if not rs:
+        return "-"
+    k = sum(r["success"] for r in rs)
+    lo, hi = wilson_interval(k, len(rs))
+    return f"{100 * k / len(rs):.1f} [{100 * lo:.0f}-{100 * hi:.0f}]"
+
+
+def bar_chart(path: pathlib.Path, groups: list[str], series: list[str], values: dict, cis: dict, title: str) -> None:
+    """A grouped bar chart (SR per method, one group per placement) with 95% CI whiskers (PIL)."""
+    from PIL import Image, ImageDraw
+
+    W, H, pad_l, pad_b, pad_t = 980, 460, 60, 120, 40
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    d.text((pad_l, 10), title, fill="black")
+    plot_h = H - pad_b - pad_t
+    for y in range(0, 101, 20):
+        yy = pad_t + plot_h * (1 - y / 100)
+        d.line([(pad_l, yy), (W - 20, yy)], fill=(225, 225, 225))
+        d.text((20, yy - 6), f"{y}%", fill="black")
+    palette = [(120, 120, 120), (230, 159, 0), (86, 180, 233), (0, 158, 115), (213, 94, 0), (204, 121, 167),
+               (0, 114, 178), (240, 228, 66), (100, 60, 160), (40, 40, 40), (160, 200, 90)]
+    gw = (W - pad_l - 20) / max(1, len(groups))
+    bw = gw * 0.8 / max(1, len(series))
+    for gi, g in enumerate(groups):
+        x0 = pad_l + gi * gw + gw * 0.1
+        d.text((x0, H - pad_b + 8), g, fill="black")
+        for si, s in enumerate(series):
+            v = values.get((g, s))
+            if v is None:
+                continue
+            xa = x0 + si * bw
+            ya = pad_t + plot_h * (1 - v / 100)
+            d.rectangle([xa, ya, xa + bw - 2, pad_t + plot_h], fill=palette[si % len(palette)])
+            lo, hi = cis[(g, s)]
+            xm = xa + bw / 2 - 1
+            d.line([(xm, pad_t + plot_h * (1 - hi / 100)), (xm, pad_t + plot_h * (1 - lo / 100))], fill="black")
+    for si, s in enumerate(series):
+        y = H - pad_b + 30 + 14 * (si % 6)
+        x = pad_l + 330 * (si // 6)
+        d.rectangle([x, y, x + 10, y + 10], fill=palette[si % len(palette)])
+        d.text((x + 16, y - 1), LABELS.get(s, s), fill="black")
+    img.save(path)
+
+
+def write_results(records: list[dict], methods: list[str], placements: list[str], objects: list[str],
+                  timing: list[dict] | None, out: pathlib.Path, args: argparse.Namespace) -> pathlib.Path:
+    by = _collect(records, methods)
+    objs = [object_label(o) for o in objects]
+    n_trials = {(p, o): len({r["seed"] for r in records if r["placement"] == p and r["object"] == o})
+                for p in placements for o in objs}
+    main_methods = [m for m in methods if m in BASE_METHODS]
+    abl_methods = [m for m in methods if m not in BASE_METHODS or m in ("entropy_nbv", "assessor_nbv", "activepose")]
+    header = ["method", "placement"] + objs + ["avg SR [95% CI]", "#NBV"]
+    rows, values, cis = [], {}, {}
+    for p in placements:
+        for m in main_methods:
+            cells = [_sr_cell(list(by[(m, p, o)].values())) for o in objs]
+            allr = [r for o in objs for r in by[(m, p, o)].values()]
+            if not allr:
+                continue
+            k = sum(r["success"] for r in allr)
+            values[(p, m)] = 100 * k / len(allr)
+            lo, hi = wilson_interval(k, len(allr))
+            cis[(p, m)] = (100 * lo, 100 * hi)
+            rows.append([LABELS[m], p] + cells + [_sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}"])
+    abl_rows = []
+    for p in placements:
+        for m in abl_methods:
+            allr = [r for o in objs for r in by[(m, p, o)].values()]
+            if not allr:
+                continue
+            abl_rows.append([LABELS.get(m, m), p, _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}",
+                             f"{np.mean([r['rejected_moves'] for r in allr]):.2f}"])
+    intro = "\n".join([
+        "# Active pose estimation (paper Tables I, III, IV; simulation)", "",
+        provenance("benchmarks.estimation"),
+        f"- trials: {args.trials} seeds per (object, placement), seeds {args.seed}..{args.seed + args.trials - 1}, "
+        "paired across methods; finished trials per (placement, object): "
+        + ", ".join(f"{p}/{o} {n_trials[(p, o)]}" for p in placements for o in objs),
+        f"- assessor: {args.assessor}; D435 depth noise on; NBV budget L = 3; M = 12, tau = 0.5, lambda = 0.6",
+        f"- objects: {', '.join(objs)} (unseen CAD parts are not in the library: "
+        f"{', '.join(o for o, l in zip(objects, objs) if o != l) or 'none'})", "",
+        "SR (%) = final pose within 5 mm and 5 deg of the truth (plain pose error). #NBV = executed NBV moves "
+        "per trial. 95% Wilson intervals on the average over all objects. PNG: estimation_sr.png.", "",
+        "## Table I: success rate per object and placement", "",
+    ])
+    write_table("estimation", header, rows, intro, out)
+    md = out / "estimation.md"
+    text = md.read_text()
+    if abl_rows:
+        text += "\n## Table III: ablations (all objects pooled)\n\n"
+        text += "| method | placement | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|\n"
+        text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
+    if timing:
+        keys = ["estimate", "imagine_renders", "assess", "candidates", "imagined_estimates", "nbv_evaluation",
+                "arm_motion_step", "sim_motion_s", "nbv_cycle"]
+        text += ("\n## Table IV: runtime (medians, ms; this machine, 2 cores; `--timing` views of the high-entropy "
+                 "placement)\n\nestimate = estimator on one 640x480 view; imagine_renders = the M = 12 imagined "
+                 "renders; assess = one assessor call (1 crop); candidates = G with IK; imagined_estimates = "
+                 "the estimator on the 12 imagined views (2 threads); nbv_evaluation = candidates scored "
+                 "(renders + estimates + assessor); arm_motion_step = env.step of the move (IK + simulated "
+                 "min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; nbv_cycle = "
+                 "decision + move + new estimate, end to end.\n\n")
+        text += "| object | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 2) + "\n"
+        for r in timing:
+            text += f"| {r['object']} | {r['n']} | " + " | ".join(
+                f"{r.get(k, float('nan')):.{2 if k == 'sim_motion_s' else 0}f}" for k in keys) + " |\n"
+    md.write_text(text)
+    if values:
+        bar_chart(out / "estimation_sr.png", placements, main_methods, values, cis,
+                  "Estimation SR by placement (95% CI), " + ", ".join(objs))
+    return md
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", default=",".join(BASE_METHODS))
+    ap.add_argument("--ablations", action="store_true", help="add Table III's ablation methods")
+    ap.add_argument("--placements", default="random,high_entropy")
+    ap.add_argument("--objects", default=DEFAULT_OBJECTS, help="library names, CAD paths, or 'unseen'")
+    ap.add_argument("--trials", type=int, default=25)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
+    ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
+    ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
+    args = ap.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.ablations:
+        methods += [m for m in (ABLATIONS_VLM if args.assessor == "vlm" else ABLATIONS_EMBEDDED) if m not in methods]
+    from policies.estimation.baselines import AGENTS
+
+    for m in methods:
+        if m not in AGENTS and m not in LABELS:
+            raise SystemExit(f"unknown method {m!r}; choose from {sorted(LABELS)}")
+    placements = [p.strip() for p in args.placements.split(",") if p.strip()]
+    objects = resolve_objects(args.objects)
+    jobs = [{"key": f"{object_label(o)}|{p}|{s}|{args.assessor}|{','.join(methods)}", "object": o, "placement": p,
+             "seed": s, "methods": methods, "assessor": args.assessor}
+            for p in placements for o in objects for s in range(args.seed, args.seed + args.trials)]
+    # Trials whose methods were already run under another method list are reused per method.
+    out_jsonl = args.out / "estimation_trials.jsonl"
+    from .common import load_done
+
+    done = load_done(out_jsonl)
+    have = defaultdict(set)
+    for r in done.values():
+        for m in r["methods"]:
+            have[(r["object"], r["placement"], r["seed"], r["assessor"])].add(m)
+    for j in jobs:
+        missing = [m for m in methods if m not in have[(object_label(j["object"]), j["placement"], j["seed"], j["assessor"])]]
+        j["methods"] = missing
+        j["key"] = f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
+    jobs = [j for j in jobs if j["methods"]]
+    run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
+    records = [r for r in load_done(out_jsonl).values() if r["assessor"] == args.assessor
+               and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements
+               and args.seed <= r["seed"] < args.seed + args.trials]
+    timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor) if args.timing else None
+    md = write_results(records, methods, placements, objects, timing, args.out, args)
+    print(md.read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,368 @@
+"""The ActivePose next-best-view agent (paper Alg. 1) and the NBV loop its baselines share.
+
+Online loop, on every real view:
+
+1. estimate the pose hypotheses (``estimator.estimate``) and take the best, ``T_base_obj =
+   T_base_cam @ T_cam_obj``;
+2. assess the view's ambiguity ``p_amb`` from the object-centred crop;
+3. stop when ``p_amb < tau`` or ``L`` moves were made; otherwise
+4. get up to ``M`` IK-feasible candidate views from the generator G around the estimated
+   object position (IK on the agent's own model of the workcell, with the part placed at
+   its estimate), imagine each one (CAD at the estimate rendered from the candidate:
+   :mod:`~policies.estimation.imagination`), compute the imagined view's entropy ``H_j``
+   (the estimator on the imagined render) and ``p_amb_j`` (the assessor on its crop), score
+   ``S_j = lambda * H_j + (1 - lambda) * p_amb_j`` and move to ``argmin_j S_j``;
+5. re-estimate from the new real view and go to 2. The returned pose is the estimate of
+   the last view.
+
+The agent sees the env only through ``ActivePose/Estimation-v0``'s public observation
+(``rgb``, ``depth``, ``mask``, ``intrinsics``, ``camera_pose``, ``joint_pos``) and action
+(``camera_pose``, ``object_pose``, ``stop``); the robot model it plans with is its own
+(:func:`~activepose_envs.workcell.compile_workcell`), as a real robot's URDF would be. A move
+the env reports as infeasible (``info["moved"] == False``) is replaced by the next-best
+candidate, so the real arm never stalls on a disagreement between the two models.
+
+Baselines (paper Sec. V) are the same loop with another selection rule
+(:mod:`~policies.estimation.baselines`).
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from activepose_envs.camera import CameraIntrinsics
+from activepose_envs.candidates import CandidateConfig, CandidateGenerator
+from activepose_envs.geometry import invert, matrix_to_quat_wxyz, pose_to_vec9
+from activepose_envs.kinematics import CameraIK, IKConfig
+from activepose_envs.objects import Part, resolve_object
+from activepose_envs.perception.crops import object_crop
+from activepose_envs.perception.protocol import Observation, PoseEstimator, PoseHypotheses
+from activepose_envs.workcell import WorkcellConfig, compile_workcell
+
+from .imagination import ImaginationConfig, ImaginedView, RobotImagination
+
+SELECTIONS = ("fusion", "random")
+
+
+@dataclass(frozen=True)
+class ActivePoseConfig:
+    """Alg. 1's parameters with the paper's defaults.
+
+    ``K``: canonical views per part (offline, for the assessor's exemplars), ``K_u``/``K_a``:
+    unambiguous/ambiguous exemplars, ``tau``: ambiguity threshold on ``p_amb``, ``M``:
+    candidate views per NBV step, ``lam``: weight of the entropy in ``S = lam * H + (1 - lam) *
+    p_amb``, ``L``: NBV budget (moves). ``threads``: imagined views estimated in parallel
+    (the estimator's kernels release the GIL). ``seed``: the candidate sampler's seed
+    (re-seeded per episode by :meth:`NBVAgent.reset`).
+    """
+
+    K: int = 48
+    K_u: int = 2
+    K_a: int = 2
+    tau: float = 0.5
+    M: int = 12
+    lam: float = 0.6
+    L: int = 3
+    threads: int = 2
+    seed: int = 0
+    imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
+    candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.tau <= 1.0:
+            raise ValueError(f"tau must be in [0, 1], got {self.tau}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"lam (lambda) must be in [0, 1], got {self.lam}")
+        if self.M < 1 or self.L < 0:
+            raise ValueError(f"need M >= 1 and L >= 0, got M={self.M}, L={self.L}")
+        if self.K_u < 1 or self.K_a < 1 or self.K < self.K_u + self.K_a:
+            raise ValueError(f"need K_u, K_a >= 1 and K >= K_u + K_a, got K={self.K}, K_u={self.K_u}, K_a={self.K_a}")
+
+
+@dataclass
+class CandidateScore:
+    """One evaluated candidate view."""
+
+    T_base_cam: NDArray[np.float64]
+    entropy: float  # H_j of the imagined view (1 if the part would not be visible)
+    p_amb: float  # p_amb_j of the imagined crop (1 if not visible)
+    score: float  # S_j
+    visible: bool
+
+
+@dataclass
+class ViewRecord:
+    """What the agent saw and decided at one real view."""
+
+    T_base_cam: NDArray[np.float64]
+    T_base_obj: NDArray[np.float64] | None  # the estimate (None: no valid estimate)
+    entropy: float
+    p_amb: float
+    decision: str  # "stop:unambiguous", "stop:budget", "stop:no_candidates", "stop:no_estimate", "move"
+    hypotheses: PoseHypotheses | None = None
+    candidates: list[CandidateScore] = field(default_factory=list)
+    chosen: int | None = None  # index into candidates of the view moved to
+    n_sampled: int = 0  # G's sampled / feasible counts
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class EpisodeTrace:
+    """One episode of an agent: the views, the final estimate and the env's verdict."""
+
+    views: list[ViewRecord] = field(default_factory=list)
+    final_pose: NDArray[np.float64] | None = None
+    moves: int = 0  # executed NBV moves
+    rejected_moves: int = 0  # moves the env's IK refused (replaced by the next candidate)
+    info: dict[str, Any] = field(default_factory=dict)  # the env's last info
+
+    @property
+    def success(self) -> bool:
+        return bool(self.info.get("is_success", False))
+
+
+def _fusion(lam: float, H: NDArray, p: NDArray) -> NDArray:
+    return lam * H + (1.0 - lam) * p
+
+
+class NBVAgent:
+    """Alg. 1's loop; ``selection="fusion"`` with ``lam`` is ActivePose (``lam = 1``: rank by
+    entropy only; ``lam = 0``: by ``p_amb`` only), ``selection="random"`` picks one random
+    feasible candidate. ``max_moves`` caps the moves below ``L`` (Random-NBV: 1).
+
+    Args:
+        part: the CAD part (a :class:`Part`, library name or CAD path) the env was made with.
+        assessor: anything with ``assess(crops) -> p_amb`` (embedded or VLM); ``None`` builds
+            the embedded default for ``part`` (trained and cached on first use).
+        estimator: a :class:`PoseEstimator`; ``None`` = ``RenderCompareEstimator(part)``.
+        workcell_config: the workcell the env was made with (the agent's robot model).
+    """
+
+    name = "nbv"
+
+    def __init__(self, part: Part | str, assessor=None, estimator: PoseEstimator | None = None,
+                 config: ActivePoseConfig = ActivePoseConfig(), selection: str = "fusion",
+                 max_moves: int | None = None, workcell_config: WorkcellConfig | None = None,
+                 ik_config: IKConfig | None = None):
+        if selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+        self.part = resolve_object(part) if not isinstance(part, Part) else part
+        self.config = config
+        self.selection = selection
+        self.max_moves = config.L if max_moves is None else min(int(max_moves), config.L)
+        if estimator is None:
+            from activepose_envs.perception import RenderCompareEstimator
+
+            estimator = RenderCompareEstimator(self.part)
+        self.estimator = estimator
+        if assessor is None:
+            from policies.assessors.embedded import EmbeddedAssessor
+
+            assessor = EmbeddedAssessor.for_part(self.part, estimator)
+        self.assessor = assessor
+        self.workcell = compile_workcell(self.part.mesh, self.part.collision, workcell_config or WorkcellConfig())
+        self._data = self.workcell.make_data()
+        mujoco.mj_resetDataKeyframe(self.workcell.model, self._data, self.workcell.ids.key_home)
+        self.ik = CameraIK(self.workcell, ik_config or IKConfig())
+        self.generator = CandidateGenerator(self.ik, config.candidates or CandidateConfig(M=config.M))
+        self.T_world_base = self.workcell.T_world_base("sensing")
+        self.T_base_world = invert(self.T_world_base)
+        self._centre = np.r_[self.part.mesh.bounds.mean(axis=0), 1.0]
+        self._imagination: RobotImagination | None = None
+        self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
+        self.rng = np.random.default_rng(config.seed)
+        self.trace = EpisodeTrace()
+        self._pending: list[int] = []  # remaining candidates, best first, for a refused move
+        self._last_valid: NDArray | None = None
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode (``seed`` re-seeds the candidate sampler)."""
+        self.rng = np.random.default_rng(self.config.seed if seed is None else seed)
+        self.trace = EpisodeTrace()
+        self._pending = []
+        self._last_valid = None
+
+    def run(self, env, seed: int | None = None, options: dict | None = None) -> EpisodeTrace:
+        """Reset ``env`` (Estimation-v0 or anything with its interface) and run one episode."""
+        obs, info = env.reset(seed=seed, options=options)
+        self.reset(seed)
+        while True:
+            action = self.act(obs, info)
+            obs, _, terminated, truncated, info = env.step(action)
+            self.trace.info = info
+            if terminated or truncated:
+                return self.trace
+            self.observe_outcome(info)
+
+    def observe_outcome(self, info: dict) -> None:
+        """Book the env's answer to a move (``info["moved"]``)."""
+        if info.get("moved"):
+            self.trace.moves += 1
+        elif info.get("ik", {}).get("requested"):
+            self.trace.rejected_moves += 1
+
+    # ------------------------------------------------------------------ one decision
+    def act(self, obs: dict, info: dict | None = None) -> dict[str, Any]:
+        """One decision on the current observation: a stop with the estimate, or a move."""
+        last = self.trace.views[-1] if self.trace.views else None
+        if last is not None and last.decision == "move" and info is not None and not info.get("moved", True):
+            # The env refused the move: same view, take the next-best candidate.
+            if self._pending:
+                j = self._pending.pop(0)
+                last.chosen = j
+                return self._move(last.candidates[j].T_base_cam, last.T_base_obj)
+            last.decision = "stop:no_candidates"
+            return self._stop(last.T_base_obj)
+        rec = self._evaluate_current(obs)
+        self.trace.views.append(rec)
+        if rec.decision != "move":
+            return self._stop(rec.T_base_obj)
+        return self._move(rec.candidates[rec.chosen].T_base_cam, rec.T_base_obj)
+
+    def _stop(self, T_base_obj: NDArray | None) -> dict[str, Any]:
+        T = T_base_obj if T_base_obj is not None else (self._last_valid if self._last_valid is not None else np.eye(4))
+        self.trace.final_pose = T
+        return {"camera_pose": pose_to_vec9(np.eye(4)), "object_pose": pose_to_vec9(T), "stop": 1}
+
+    def _move(self, T_base_cam: NDArray, T_base_obj: NDArray | None) -> dict[str, Any]:
+        T = T_base_obj if T_base_obj is not None else np.eye(4)
+        return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T), "stop": 0}
+
+    def estimate_view(self, obs: dict) -> tuple[PoseHypotheses, NDArray | None, float, float]:
+        """(hypotheses, T_base_obj or None, H, p_amb) of a real observation."""
+        t0 = time.perf_counter()
+        o = Observation.from_env(obs)
+        hyp = self.estimator.estimate(o)
+        t1 = time.perf_counter()
+        if not hyp.valid or o.rgb is None or not o.mask.any():
+            return hyp, None, 1.0, 1.0
+        T = np.asarray(obs["camera_pose"], dtype=float) @ hyp.best
+        p = float(np.asarray(self.assessor.assess(object_crop(o.rgb, o.mask)[None]))[0])
+        self._timings = {"estimate": (t1 - t0) * 1e3, "assess": (time.perf_counter() - t1) * 1e3}
+        return hyp, T, float(hyp.entropy), p
+
+    def _evaluate_current(self, obs: dict) -> ViewRecord:
+        self._timings = {}
+        T_base_cam = np.asarray(obs["camera_pose"], dtype=float)
+        hyp, T_obj, H, p = self.estimate_view(obs)
+        rec = ViewRecord(T_base_cam, T_obj, H, p, "move", hypotheses=hyp, timings_ms=dict(self._timings))
+        if T_obj is not None:
+            self._last_valid = T_obj
+        budget_left = min(int(np.asarray(obs.get("nbv_remaining", self.config.L))), self.max_moves - self.trace.moves)
+        if T_obj is None and self._last_valid is None:
+            rec.decision = "stop:no_estimate"
+        elif T_obj is not None and p < self.config.tau:
+            rec.decision = "stop:unambiguous"
+        elif budget_left <= 0:
+            rec.decision = "stop:budget"
+        if rec.decision != "move":
+            return rec
+        T_plan = T_obj if T_obj is not None else self._last_valid
+        t0 = time.perf_counter()
+        cset = self.generator.generate(T_base_cam, (T_plan @ self._centre)[:3], self._agent_qpos(obs, T_plan), self.rng)
+        rec.timings_ms["candidates"] = (time.perf_counter() - t0) * 1e3
+        rec.n_sampled = cset.n_sampled
+        if not cset.candidates:
+            rec.decision = "stop:no_candidates"
+            return rec
+        poses = [c.T_base_cam for c in cset.candidates]
+        if self.selection == "random":
+            j = int(self.rng.integers(len(poses)))
+            rec.candidates = [CandidateScore(T, float("nan"), float("nan"), float("nan"), True) for T in poses]
+            rec.chosen = j
+            self._pending = [i for i in self.rng.permutation(len(poses)) if i != j]
+            return rec
+        t1 = time.perf_counter()
+        rec.candidates = self.score_candidates(poses, T_plan, obs, rec.timings_ms)
+        rec.timings_ms["nbv_evaluation"] = (time.perf_counter() - t1) * 1e3
+        order = np.argsort([c.score for c in rec.candidates], kind="stable")
+        rec.chosen = int(order[0])
+        self._pending = [int(i) for i in order[1:]]
+        return rec
+
+    def _agent_qpos(self, obs: dict, T_base_obj: NDArray) -> NDArray:
+        """The agent's model state: measured sensing joints, the part at its estimate."""
+        q = self._data.qpos.copy()
+        ids = self.workcell.ids
+        q[ids.sensing_qpos] = np.asarray(obs["joint_pos"], dtype=float)
+        T_world_obj = self.T_world_base @ T_base_obj
+        a = ids.object_qpos
+        q[a: a + 3] = T_world_obj[:3, 3]
+        q[a + 3: a + 7] = matrix_to_quat_wxyz(T_world_obj[:3, :3])
+        return q
+
+    # ------------------------------------------------------------------ NBV scoring
+    def imagination(self, intrinsics: CameraIntrinsics) -> RobotImagination:
+        im = self._imagination
+        if im is None or im.intrinsics != intrinsics:
+            if im is not None:
+                im.close()
+            im = self._imagination = RobotImagination(self.part.mesh, intrinsics, self.T_base_world,
+                                                      self.config.imagination)
+        return im
+
+    def score_candidates(self, poses: Sequence[NDArray], T_base_obj: NDArray, obs: dict,
+                         timings_ms: dict[str, float] | None = None) -> list[CandidateScore]:
+        """Imagine every candidate view and score it (``S = lam * H + (1 - lam) * p_amb``).
+
+        A candidate from which the estimated part would not be visible scores ``H = p = 1``.
+        With ``lam = 0`` the imagined views are not estimated, with ``lam = 1`` not assessed.
+        """
+        lam = self.config.lam
+        K = obs["intrinsics"]
+        intr = K if isinstance(K, CameraIntrinsics) else _intrinsics_of(obs)
+        im = self.imagination(intr)
+        t0 = time.perf_counter()
+        views: list[ImaginedView] = [im.imagine(T, T_base_obj) for T in poses]
+        t1 = time.perf_counter()
+        vis = [i for i, v in enumerate(views) if v.visible]
+        H = np.ones(len(views))
+        p = np.ones(len(views))
+        if vis and lam > 0:
+            obs_list = [views[i].obs for i in vis]
+            if self._pool is not None and len(obs_list) > 1:
+                hyps = list(self._pool.map(self.estimator.estimate, obs_list))
+            else:
+                hyps = [self.estimator.estimate(o) for o in obs_list]
+            H[vis] = [h.entropy if h.valid else 1.0 for h in hyps]
+        t2 = time.perf_counter()
+        if vis and lam < 1:
+            p[vis] = np.asarray(self.assessor.assess(np.stack([views[i].crop for i in vis])), dtype=float)
+        t3 = time.perf_counter()
+        if timings_ms is not None:
+            timings_ms.update({"imagine_renders": (t1 - t0) * 1e3, "imagined_estimates": (t2 - t1) * 1e3,
+                               "imagined_assess": (t3 - t2) * 1e3})
+        S = _fusion(lam, H, p)
+        return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), views[i].visible)
+                for i, T in enumerate(poses)]
+
+    def close(self) -> None:
+        if self._imagination is not None:
+            self._imagination.close()
+            self._imagination = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+
+def _intrinsics_of(obs: dict) -> CameraIntrinsics:
+    K = np.asarray(obs["intrinsics"], dtype=float)
+    H, W = np.asarray(obs["depth"]).shape[:2]
+    return CameraIntrinsics(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+
+class ActivePoseAgent(NBVAgent):
+    """ActivePose (paper Alg. 1): fused entropy + assessor ranking, ``lam = 0.6``."""
+
+    name = "activepose"
+
+
+__all__ = ["ActivePoseAgent", "ActivePoseConfig", "CandidateScore", "EpisodeTrace", "NBVAgent", "ViewRecord"]

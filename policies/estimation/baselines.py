@@ -1,0 +1,108 @@
+"""The paper's baselines (Sec. V) as variants of the NBV loop of :mod:`~policies.estimation.agent`.
+
+* **Fixed-View**: estimate once from the first view and stop.
+* **Random-NBV**: if the first view is ambiguous (``p_amb >= tau``), move to one random
+  IK-feasible candidate of G, estimate again and stop.
+* **Entropy-NBV**: Alg. 1 with candidates ranked by the imagined entropy only (``lam = 1``).
+* **VLM-NBV**: Alg. 1 ranked by the assessor's ``p_amb`` only (``lam = 0``); with the embedded
+  assessor this is "assessor-only".
+
+Every NBV variant starts a move only when the current view is judged ambiguous
+(``p_amb >= tau``, Alg. 1's trigger), so the methods differ in *where* they look, not in
+*whether*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from activepose_envs.perception.protocol import PoseEstimator
+
+from .agent import ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
+
+
+class FixedViewAgent(NBVAgent):
+    """Estimate once and stop (no assessor, no moves)."""
+
+    name = "fixed_view"
+
+    def __init__(self, part, estimator: PoseEstimator | None = None, config: ActivePoseConfig = ActivePoseConfig(),
+                 **kwargs: Any):
+        self._no_assessor = True
+        super().__init__(part, assessor=_NoAssessor(), estimator=estimator, config=config, max_moves=0, **kwargs)
+
+    def _evaluate_current(self, obs: dict) -> ViewRecord:
+        import time
+
+        from activepose_envs.perception.protocol import Observation
+
+        t0 = time.perf_counter()
+        hyp = self.estimator.estimate(Observation.from_env(obs))
+        T_cam = np.asarray(obs["camera_pose"], dtype=float)
+        T = T_cam @ hyp.best if hyp.valid else None
+        return ViewRecord(T_cam, T, float(hyp.entropy) if hyp.valid else 1.0, float("nan"),
+                          "stop:fixed_view" if T is not None else "stop:no_estimate", hypotheses=hyp,
+                          timings_ms={"estimate": (time.perf_counter() - t0) * 1e3})
+
+
+class _NoAssessor:
+    def assess(self, crops):  # pragma: no cover - Fixed-View never asks
+        raise RuntimeError("Fixed-View does not assess ambiguity")
+
+
+class RandomNBVAgent(NBVAgent):
+    """On ambiguity, one random feasible candidate, a second estimate, stop."""
+
+    name = "random_nbv"
+
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
+        super().__init__(part, assessor, estimator, config, selection="random", max_moves=1, **kw)
+
+
+class EntropyNBVAgent(NBVAgent):
+    """Alg. 1 ranked by imagined entropy only (``lam = 1``)."""
+
+    name = "entropy_nbv"
+
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
+        super().__init__(part, assessor, estimator, dataclasses.replace(config, lam=1.0), **kw)
+
+
+class AssessorNBVAgent(NBVAgent):
+    """Alg. 1 ranked by ``p_amb`` only (``lam = 0``): the paper's VLM-NBV."""
+
+    name = "assessor_nbv"
+
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
+        super().__init__(part, assessor, estimator, dataclasses.replace(config, lam=0.0), **kw)
+
+
+#: Method name -> agent class (the benchmark's ``--methods`` names).
+AGENTS: dict[str, type[NBVAgent]] = {
+    "fixed_view": FixedViewAgent,
+    "random_nbv": RandomNBVAgent,
+    "entropy_nbv": EntropyNBVAgent,
+    "assessor_nbv": AssessorNBVAgent,
+    "activepose": ActivePoseAgent,
+}
+
+
+def make_agent(method: str, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(),
+               **kwargs: Any) -> NBVAgent:
+    """An agent by method name; ``"activepose_lam0.3"`` etc. give ActivePose with another lambda."""
+    if method.startswith("activepose_lam"):
+        lam = float(method[len("activepose_lam"):])
+        return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config, lam=lam), **kwargs)
+    if method not in AGENTS:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(AGENTS)} or 'activepose_lam<x>'")
+    cls = AGENTS[method]
+    if cls is FixedViewAgent:
+        return cls(part, estimator=estimator, config=config, **kwargs)
+    return cls(part, assessor, estimator, config, **kwargs)
+
+
+__all__ = ["AGENTS", "AssessorNBVAgent", "EntropyNBVAgent", "EpisodeTrace", "FixedViewAgent", "RandomNBVAgent",
+           "make_agent"]

@@ -1,0 +1,135 @@
+"""The ActivePose NBV agent (Alg. 1), its baselines and robot imagination, on the real env."""
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import activepose_envs  # noqa: F401
+from activepose_envs.geometry import invert
+from activepose_envs.objects import make_part
+from activepose_envs.perception import RenderCompareEstimator
+from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
+from policies.estimation import (ActivePoseAgent, ActivePoseConfig, FixedViewAgent, RandomNBVAgent, RobotImagination,
+                                 make_agent)
+
+SMALL = EmbeddedConfig(n_views=60, canonical_K=8, seed=0)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    part = make_part("peg")
+    est = RenderCompareEstimator(part)
+    assessor = EmbeddedAssessor.for_part(part, est, SMALL)
+    env = gym.make("ActivePose/Estimation-v0", object=part, placement="random")
+    yield part, est, assessor, env
+    env.close()
+    mp.undo()
+
+
+def test_stops_at_once_on_an_unambiguous_view(setup):
+    part, est, assessor, env = setup
+    # tau = 1: every p_amb < 1, so the first view is judged unambiguous.
+    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig(tau=1.0))
+    trace = agent.run(env, seed=3)
+    assert len(trace.views) == 1 and trace.views[0].decision == "stop:unambiguous"
+    assert trace.moves == 0 and trace.info["nbv_count"] == 0 and trace.info["stopped"]
+    # The env scored exactly the estimate of that view.
+    T_est = trace.views[0].T_base_obj
+    T_true = trace.info["privileged"]["T_base_obj"]
+    assert np.allclose(trace.final_pose, T_est)
+    err_mm = np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3
+    assert abs(err_mm - trace.info["pose_error"]["trans_mm"]) < 1e-6
+
+
+def test_takes_at_most_L_moves_and_picks_argmin_of_S(setup):
+    part, est, assessor, env = setup
+    cfg = ActivePoseConfig(tau=0.0, L=2)  # never unambiguous: the budget ends the episode
+    agent = ActivePoseAgent(part, assessor, est, cfg)
+    trace = agent.run(env, seed=5)
+    assert trace.moves == 2 == trace.info["nbv_count"]
+    assert [v.decision for v in trace.views] == ["move", "move", "stop:budget"]
+    for v in trace.views[:2]:
+        S = np.array([c.score for c in v.candidates])
+        H = np.array([c.entropy for c in v.candidates])
+        p = np.array([c.p_amb for c in v.candidates])
+        assert len(v.candidates) >= 1 and np.allclose(S, cfg.lam * H + (1 - cfg.lam) * p)
+        assert v.chosen == int(np.argmin(S))
+        assert np.all((H >= 0) & (H <= 1)) and np.all((p >= 0) & (p <= 1))
+    # The camera went where the agent chose (executed through the env's IK and motion).
+    chosen = trace.views[1].candidates[trace.views[1].chosen].T_base_cam
+    assert np.linalg.norm(trace.views[2].T_base_cam[:3, 3] - chosen[:3, 3]) < 0.005
+    assert len(trace.views[-1].candidates) == 0
+
+
+def test_baselines_follow_their_definitions(setup):
+    part, est, assessor, env = setup
+    fixed = FixedViewAgent(part, est)
+    tr = fixed.run(env, seed=7)
+    assert len(tr.views) == 1 and tr.moves == 0 and tr.views[0].decision == "stop:fixed_view"
+
+    rnd = RandomNBVAgent(part, assessor, est, ActivePoseConfig(tau=0.0))
+    tr = rnd.run(env, seed=7)
+    assert tr.moves == 1 and len(tr.views) == 2 and tr.views[-1].decision == "stop:budget"
+    assert np.isnan(tr.views[0].candidates[0].score)  # random: no scoring at all
+
+    ent = make_agent("entropy_nbv", part, assessor, est, ActivePoseConfig(tau=0.0, L=1))
+    tr = ent.run(env, seed=7)
+    v = tr.views[0]
+    assert ent.config.lam == 1.0 and all(c.score == c.entropy for c in v.candidates)
+    assert v.chosen == int(np.argmin([c.entropy for c in v.candidates]))
+
+    ass = make_agent("assessor_nbv", part, assessor, est, ActivePoseConfig(tau=0.0, L=1))
+    tr = ass.run(env, seed=7)
+    v = tr.views[0]
+    assert ass.config.lam == 0.0 and all(c.score == c.p_amb for c in v.candidates)
+    lam3 = make_agent("activepose_lam0.3", part, assessor, est)
+    assert lam3.config.lam == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="unknown method"):
+        make_agent("greedy", part, assessor, est)
+
+
+def test_imagination_matches_the_real_view_at_the_true_pose(setup):
+    """Rendering the CAD at the *true* pose from the current camera reproduces the real mask."""
+    part, est, assessor, env = setup
+    obs, info = env.reset(seed=11)
+    T_base_cam = obs["camera_pose"]
+    T_base_obj = info["privileged"]["T_base_obj"]
+    T_base_world = invert(info["privileged"]["T_world_base"])
+    from activepose_envs.camera import CameraIntrinsics
+
+    K = obs["intrinsics"]
+    H, W = obs["depth"].shape
+    intr = CameraIntrinsics(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    im = RobotImagination(part.mesh, intr, T_base_world)
+    v = im.imagine(T_base_cam, T_base_obj)
+    im.close()
+    assert v.visible and v.crop.shape == (224, 224, 3)
+    u0, v0, w, h = v.window
+    real = obs["mask"].astype(bool)
+    window_real = real[v0: v0 + h, u0: u0 + w]
+    assert window_real.sum() == real.sum()  # the window holds the whole object
+    inter = np.logical_and(window_real, v.obs.mask).sum()
+    union = np.logical_or(window_real, v.obs.mask).sum()
+    assert inter / union > 0.9
+    # Depth agrees on the object (noise-free truth vs noisy real: within a few mm).
+    both = window_real & v.obs.mask & (obs["depth"][v0: v0 + h, u0: u0 + w] > 0) & (v.obs.depth > 0)
+    d = np.abs(obs["depth"][v0: v0 + h, u0: u0 + w][both] - v.obs.depth[both])
+    assert np.median(d) < 0.003
+    # A pose behind the camera is "not visible", not an error.
+    behind = T_base_cam @ np.diag([1.0, 1.0, 1.0, 1.0])
+    behind[:3, 3] = T_base_cam[:3, 3] - 0.3 * T_base_cam[:3, 2]
+    assert not RobotImagination(part.mesh, intr, T_base_world).imagine(T_base_cam, behind).visible
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="tau"):
+        ActivePoseConfig(tau=1.5)
+    with pytest.raises(ValueError, match="lam"):
+        ActivePoseConfig(lam=-0.1)
+    with pytest.raises(ValueError, match="K_u"):
+        ActivePoseConfig(K_u=0)
+    assert dataclasses.asdict(ActivePoseConfig())["M"] == 12
