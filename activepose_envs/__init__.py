@@ -21,6 +21,7 @@ ENV_IDS: dict[str, tuple[str, dict]] = {
     "ActivePose/TrackCircular-v0": ("activepose_envs.envs.tracking:TrackingEnv", {"scenario": "circular"}),
     "ActivePose/TrackOcclusion-v0": ("activepose_envs.envs.tracking:TrackingEnv", {"scenario": "occlusion"}),
     "ActivePose/TrackRandom-v0": ("activepose_envs.envs.tracking:TrackingEnv", {"scenario": "random"}),
+    "ActivePose/PegInHole-v0": ("activepose_envs.envs.peg_in_hole:PegInHoleEnv", {}),
 }
 
 
@@ -30,7 +31,7 @@ def register_envs() -> None:
 
     for env_id, (entry_point, kwargs) in ENV_IDS.items():
         if env_id not in gym.registry:
-            max_steps = None if "Estimation" in env_id else 200
+            max_steps = None if ("Estimation" in env_id or "PegInHole" in env_id) else 200
             gym.register(id=env_id, entry_point=entry_point, kwargs=dict(kwargs), max_episode_steps=max_steps)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import pathlib
 from dataclasses import dataclass, field
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -307,9 +308,16 @@ def compile_workcell(
     object_mesh: trimesh.Trimesh,
     object_collision: tuple[trimesh.Trimesh, ...] | None = None,
     config: WorkcellConfig = WorkcellConfig(),
+    customize: "Callable[[mujoco.MjSpec], None] | None" = None,
 ) -> Workcell:
-    """Build and compile the workcell; add the combined ``home`` keyframe."""
+    """Build and compile the workcell; add the combined ``home`` keyframe.
+
+    ``customize(spec)``, if given, edits the spec before compilation (e.g. the peg-in-hole
+    env adds its socket); it must not add degrees of freedom (the keyframe assumes none).
+    """
     spec = build_spec(object_mesh, object_collision, config)
+    if customize is not None:
+        customize(spec)
     model = spec.compile()
     ids = _collect_ids(model)
     # Combined keyframe: both arms at home, object resting in the middle of the workspace.

@@ -110,7 +110,7 @@ class EstimationEnv(gym.Env):
         self.width, self.height = int(image_size[0]), int(image_size[1])
 
         cfg = workcell_config or WorkcellConfig()
-        self.workcell: Workcell = compile_workcell(self.part.mesh, self.part.collision, cfg)
+        self.workcell: Workcell = self._compile_workcell(cfg)
         self.model = self.workcell.model
         self.data = self.workcell.make_data()
         self.ik = CameraIK(self.workcell, ik_config or IKConfig())
@@ -149,6 +149,10 @@ class EstimationEnv(gym.Env):
         self._watch = set(self.ik.arm_geoms)
 
     # ------------------------------------------------------------------ helpers
+    def _compile_workcell(self, cfg: WorkcellConfig) -> Workcell:
+        """The workcell of this env (subclasses add bodies, e.g. PegInHole-v0's socket)."""
+        return compile_workcell(self.part.mesh, self.part.collision, cfg)
+
     @property
     def estimator(self):
         """The env's own CAD-based estimator (used by placements that need entropies)."""
