@@ -127,6 +127,8 @@ def run_trials(jobs: Sequence[dict], worker: Callable[[dict], dict], out_jsonl: 
           f"with {workers} worker(s)", flush=True)
     t0 = time.time()
     with open(out_jsonl, "a") as f:
+        if out_jsonl.stat().st_size and not out_jsonl.read_bytes().endswith(b"\n"):
+            f.write("\n")  # a line cut off by an interruption: end it, so the next record starts clean
         def record(res: dict, i: int) -> None:
             f.write(json.dumps(res) + "\n")
             f.flush()

@@ -1,0 +1,50 @@
+"""benchmarks.estimation: an interrupted run resumes without losing or repeating a trial."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+
+def _run(out, trials):
+    return [sys.executable, "-m", "benchmarks.estimation", "--methods", "fixed_view", "--objects", "peg",
+            "--placements", "random", "--trials", str(trials), "--workers", "1", "--out", str(out)]
+
+
+def _records(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@pytest.mark.timeout(600)
+def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
+    out = tmp_path / "res"
+    jsonl = out / "estimation_trials.jsonl"
+    env = dict(os.environ)
+    proc = subprocess.Popen(_run(out, 4), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        if jsonl.is_file() and len(_records(jsonl)) >= 1:
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"the benchmark ended before the kill: {proc.stderr.read().decode()[-2000:]}")
+        time.sleep(0.2)
+    proc.kill()
+    proc.wait()
+    first = _records(jsonl)
+    assert 1 <= len(first) < 4, "kill the run mid-way"
+    # An interruption in the middle of a write leaves a cut-off line: that trial runs again.
+    with open(jsonl, "a") as f:
+        f.write('{"key": "peg|random|3|embedded|fixed_view", "obj')
+    res = subprocess.run(_run(out, 4), capture_output=True, text=True, env=env, timeout=500)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = jsonl.read_text().splitlines()
+    recs = [json.loads(line) for line in lines if line.strip() and not line.endswith('"obj')]
+    seeds = sorted(r["seed"] for r in recs)
+    assert seeds == [0, 1, 2, 3], seeds  # every trial exactly once
+    for r in first:  # the finished trials were kept, not rerun
+        assert r in recs
+    md = (out / "estimation.md").read_text()
+    assert "Fixed-View" in md and "random/peg 4" in md
