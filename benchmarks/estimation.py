@@ -210,10 +210,10 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str) ->
         s = seed
         while len(rec["nbv_evaluation"]) < n and s < seed + 10 * n:
             obs, info = env.reset(seed=s)
-            agent.reset(s)
+            agent.reset(seed=s)
             s += 1
             t0 = time.perf_counter()
-            action = agent.act(obs, info)
+            action = agent.act(obs)
             v = agent.trace.views[-1]
             if v.decision != "move":
                 continue
@@ -223,7 +223,6 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str) ->
             t1 = time.perf_counter()
             obs, _, term, trunc, info = env.step(action)
             t2 = time.perf_counter()
-            agent.observe_outcome(info)
             agent.estimate_view(obs)
             t3 = time.perf_counter()
             rec["arm_motion_step"].append((t2 - t1) * 1e3)

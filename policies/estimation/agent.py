@@ -19,8 +19,8 @@ The agent sees the env only through ``ActivePose/Estimation-v0``'s public observ
 (``rgb``, ``depth``, ``mask``, ``intrinsics``, ``camera_pose``, ``joint_pos``) and action
 (``camera_pose``, ``object_pose``, ``stop``); the robot model it plans with is its own
 (:func:`~activepose_envs.workcell.compile_workcell`), as a real robot's URDF would be. A move
-the env reports as infeasible (``info["moved"] == False``) is replaced by the next-best
-candidate, so the real arm never stalls on a disagreement between the two models.
+the env refuses as infeasible is replaced by the next-best candidate (a refusal is seen in the observation: the camera did not move), so the real arm
+never stalls on a disagreement between the two models.
 
 Baselines (paper Sec. V) are the same loop with another selection rule
 (:mod:`~policies.estimation.baselines`).
@@ -95,6 +95,7 @@ class CandidateScore:
     p_amb: float  # p_amb_j of the imagined crop (1 if not visible)
     score: float  # S_j
     visible: bool
+    imagined: NDArray[np.uint8] | None = None  # the imagined object-centred crop (for inspection)
 
 
 @dataclass
@@ -122,6 +123,7 @@ class EpisodeTrace:
     moves: int = 0  # executed NBV moves
     rejected_moves: int = 0  # moves the env's IK refused (replaced by the next candidate)
     info: dict[str, Any] = field(default_factory=dict)  # the env's last info
+    seed: int | None = None
 
     @property
     def success(self) -> bool:
@@ -183,49 +185,61 @@ class NBVAgent:
         self._last_valid: NDArray | None = None
 
     # ------------------------------------------------------------------ episode
-    def reset(self, seed: int | None = None) -> None:
-        """Start a new episode (``seed`` re-seeds the candidate sampler)."""
+    def reset(self, obs: dict | None = None, info: dict | None = None, *, seed: int | None = None) -> None:
+        """Start a new episode (``seed`` re-seeds the candidate sampler; ``obs``/``info`` are
+        accepted for the ``policy.reset(obs, info)`` convention of ``activepose-inspect``)."""
         self.rng = np.random.default_rng(self.config.seed if seed is None else seed)
-        self.trace = EpisodeTrace()
+        self.trace = EpisodeTrace(seed=seed)
         self._pending = []
         self._last_valid = None
 
     def run(self, env, seed: int | None = None, options: dict | None = None) -> EpisodeTrace:
         """Reset ``env`` (Estimation-v0 or anything with its interface) and run one episode."""
         obs, info = env.reset(seed=seed, options=options)
-        self.reset(seed)
+        self.reset(obs, info, seed=seed)
         while True:
-            action = self.act(obs, info)
+            action = self.act(obs)
             obs, _, terminated, truncated, info = env.step(action)
             self.trace.info = info
             if terminated or truncated:
                 return self.trace
-            self.observe_outcome(info)
-
-    def observe_outcome(self, info: dict) -> None:
-        """Book the env's answer to a move (``info["moved"]``)."""
-        if info.get("moved"):
-            self.trace.moves += 1
-        elif info.get("ik", {}).get("requested"):
-            self.trace.rejected_moves += 1
 
     # ------------------------------------------------------------------ one decision
-    def act(self, obs: dict, info: dict | None = None) -> dict[str, Any]:
+    def act(self, obs: dict) -> dict[str, Any]:
         """One decision on the current observation: a stop with the estimate, or a move."""
         last = self.trace.views[-1] if self.trace.views else None
-        if last is not None and last.decision == "move" and info is not None and not info.get("moved", True):
-            # The env refused the move: same view, take the next-best candidate.
-            if self._pending:
-                j = self._pending.pop(0)
-                last.chosen = j
-                return self._move(last.candidates[j].T_base_cam, last.T_base_obj)
-            last.decision = "stop:no_candidates"
-            return self._stop(last.T_base_obj)
+        if last is not None and last.decision == "move":
+            if _same_view(np.asarray(obs["camera_pose"], dtype=float), last.T_base_cam):
+                # The env refused the move (the camera did not move): take the next-best candidate.
+                self.trace.rejected_moves += 1
+                if self._pending:
+                    j = self._pending.pop(0)
+                    last.chosen = j
+                    return self._move(last.candidates[j].T_base_cam, last.T_base_obj)
+                last.decision = "stop:no_candidates"
+                return self._stop(last.T_base_obj)
+            self.trace.moves += 1
         rec = self._evaluate_current(obs)
         self.trace.views.append(rec)
         if rec.decision != "move":
             return self._stop(rec.T_base_obj)
         return self._move(rec.candidates[rec.chosen].T_base_cam, rec.T_base_obj)
+
+    def viz_extras(self):
+        """For :class:`~activepose_envs.viz.RerunRecorder` (``activepose-inspect``): the last
+        view's hypotheses (+ entropy, p_amb) and its scored candidates with imagined crops."""
+        if not self.trace.views:
+            return
+        v = self.trace.views[-1]
+        if v.hypotheses is not None and v.hypotheses.valid:
+            T_cam = v.T_base_cam
+            yield "hypotheses", {"poses": [T_cam @ P for P in v.hypotheses.poses], "weights": v.hypotheses.weights,
+                                 "entropy": v.entropy, "p_amb": None if np.isnan(v.p_amb) else v.p_amb}
+        if v.candidates:
+            scores = [0.0 if np.isnan(c.score) else c.score for c in v.candidates]
+            yield "candidates", {"poses": [c.T_base_cam for c in v.candidates], "scores": scores,
+                                 "chosen": v.chosen, "imagined": [c.imagined for c in v.candidates]
+                                 if all(c.imagined is not None for c in v.candidates) else None}
 
     def _stop(self, T_base_obj: NDArray | None) -> dict[str, Any]:
         T = T_base_obj if T_base_obj is not None else (self._last_valid if self._last_valid is not None else np.eye(4))
@@ -341,8 +355,8 @@ class NBVAgent:
             timings_ms.update({"imagine_renders": (t1 - t0) * 1e3, "imagined_estimates": (t2 - t1) * 1e3,
                                "imagined_assess": (t3 - t2) * 1e3})
         S = _fusion(lam, H, p)
-        return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), views[i].visible)
-                for i, T in enumerate(poses)]
+        return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), views[i].visible,
+                               views[i].crop) for i, T in enumerate(poses)]
 
     def close(self) -> None:
         if self._imagination is not None:
@@ -351,6 +365,11 @@ class NBVAgent:
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
+
+
+def _same_view(T_a: NDArray, T_b: NDArray, trans_m: float = 1e-3, rot_deg: float = 0.5) -> bool:
+    c = np.clip((np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1) / 2, -1, 1)
+    return bool(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) < trans_m and np.degrees(np.arccos(c)) < rot_deg)
 
 
 def _intrinsics_of(obs: dict) -> CameraIntrinsics:
