@@ -1,15 +1,24 @@
-"""``make demo`` / ``activepose-demo``: the workcell, a part, and a few candidate views.
+"""``make demo`` / ``activepose-demo``: one full ActivePose estimation episode on embedded defaults.
 
-Builds ``ActivePose/Estimation-v0`` on embedded defaults, places a part at random, asks the
-candidate-view generator G for IK-feasible views around it and moves the wrist camera
-through some of them, saving the wrist RGB, depth and mask and a world-camera view of every
-stop as PNG files. Later issues turn this into the full ActivePose pipeline.
+The part is placed at an ambiguous start (``placement="high_entropy"``: the first view hides
+its disambiguating feature); the ActivePose agent (paper Alg. 1) estimates the pose, asks
+the embedded assessor whether the view is ambiguous, and if so imagines the M = 12
+IK-feasible candidate views, scores them with ``S = lambda * H + (1 - lambda) * p_amb`` and
+moves the wrist camera to the best one, until the view is unambiguous or the budget L = 3 is
+spent. Every step prints p_amb, the entropy, the chosen view and its score; the episode
+ends with the final pose error. Everything is saved for inspection: a rerun recording
+(wrist RGB-D, hypotheses coloured by weight, candidate frustums with their imagined views,
+the chosen NBV) and PNGs of every real view.
+
+On a fresh machine the first run trains and caches the part's embedded assessor (about a
+minute or two on 2 cores); later runs start at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 
 import numpy as np
 
@@ -27,63 +36,90 @@ def _depth_png(depth: np.ndarray) -> np.ndarray:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--object", default="flange", help="library part name or a CAD file path")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--views", type=int, default=3, help="how many candidate views to visit")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs/demo"))
-    args = ap.parse_args(argv)
-
+def run_estimation_demo(obj: str = "flange", seed: int = 0, out: pathlib.Path = pathlib.Path("outputs/demo"),
+                        placement: str = "high_entropy", max_seed_tries: int = 10) -> dict:
+    """Run (and record) one ActivePose episode; returns a summary dict."""
     import gymnasium as gym
     from PIL import Image
 
     import activepose_envs  # noqa: F401
-    from activepose_envs.candidates import CandidateGenerator
-    from activepose_envs.envs import action_from_poses
     from activepose_envs.viz import RerunRecorder
+    from policies.estimation import ActivePoseAgent
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    rrd = args.out / "estimation.rrd"
-    env = RerunRecorder(gym.make("ActivePose/Estimation-v0", object=args.object, render_mode="rgb_array",
-                                 nbv_budget=args.views), path=rrd, application_id="activepose_demo")
-    u = env.unwrapped
-    obs, info = env.reset(seed=args.seed)
-    T_obj = info["privileged"]["T_base_obj"]
-    gen = CandidateGenerator(u.ik)
-    rng = np.random.default_rng(args.seed)
-    print(f"workcell: {u.model.nbody} bodies, {u.model.nu} actuators; part '{u.part.name}' "
-          f"({u.part.max_extent * 1000:.0f} mm, feature: {u.part.feature or 'n/a'})")
-    saved: list[pathlib.Path] = []
+    out.mkdir(parents=True, exist_ok=True)
+    base_env = gym.make("ActivePose/Estimation-v0", object=obj, placement=placement, render_mode="rgb_array")
+    part = base_env.unwrapped.part
+    print(f"part '{part.name}' ({part.max_extent * 1000:.0f} mm, feature: {part.feature or 'n/a'}); "
+          f"placement: {placement}")
+    print("loading the estimator and the embedded assessor (trained and cached on first use) ...", flush=True)
+    agent = ActivePoseAgent(part, estimator=base_env.unwrapped.estimator)
+    cfg = agent.config
+    print(f"ActivePose: tau={cfg.tau}, M={cfg.M}, lambda={cfg.lam}, L={cfg.L}")
 
-    def save(step: int, obs: dict) -> None:
-        stem = args.out / f"view{step}"
+    # An ambiguous start: the first seed (from `seed`) whose first view the assessor judges ambiguous.
+    chosen_seed = None
+    for s in range(seed, seed + max_seed_tries):
+        obs, info = base_env.reset(seed=s)
+        hyp, T, H, p = agent.estimate_view(obs)
+        if p >= cfg.tau:
+            chosen_seed = s
+            break
+        print(f"  seed {s}: first view judged unambiguous (p_amb={p:.2f}, H={H:.2f}); trying the next seed")
+    if chosen_seed is None:
+        chosen_seed = seed
+        print(f"  no ambiguous start in {max_seed_tries} seeds; running seed {seed} anyway")
+
+    rrd = out / "estimation.rrd"
+    env = RerunRecorder(base_env, path=rrd, application_id="activepose_demo")
+    obs, info = env.reset(seed=chosen_seed)
+    agent.reset(obs, info, seed=chosen_seed)
+    step = 0
+    images: list[pathlib.Path] = []
+    while True:
+        stem = out / f"view{step}"
         Image.fromarray(obs["rgb"]).save(f"{stem}_rgb.png")
         Image.fromarray(_depth_png(obs["depth"])).save(f"{stem}_depth.png")
-        Image.fromarray(obs["mask"] * 255).save(f"{stem}_mask.png")
         Image.fromarray(env.render()).save(f"{stem}_world.png")
-        saved.extend(pathlib.Path(f"{stem}_{k}.png") for k in ("rgb", "depth", "mask", "world"))
-
-    save(0, obs)
-    print(f"view 0: camera at {np.round(obs['camera_pose'][:3, 3], 3)} (base frame), "
-          f"object pixels {int(obs['mask'].sum())}")
-    for k in range(1, args.views + 1):
-        cs = gen.generate(obs["camera_pose"], T_obj[:3, 3], u.data.qpos, rng)
-        if not cs.candidates:
-            print(f"view {k}: no IK-feasible candidate among {cs.n_sampled} samples; stopping")
+        images += [pathlib.Path(f"{stem}_{k}.png") for k in ("rgb", "depth", "world")]
+        action = agent.act(obs)
+        for name, data in agent.viz_extras():
+            env.log_extras(name, data)
+        v = agent.trace.views[-1]
+        line = f"view {step}: p_amb={v.p_amb:.3f}  H={v.entropy:.3f}  -> {v.decision}"
+        if v.decision == "move":
+            c = v.candidates[v.chosen]
+            d = c.T_base_cam[:3, 3] - (v.T_base_obj[:3, 3] if v.T_base_obj is not None else 0)
+            line += (f": view {v.chosen} of {len(v.candidates)} candidates (S={c.score:.3f}: H={c.entropy:.3f}, "
+                     f"p_amb={c.p_amb:.3f}), {np.linalg.norm(d) * 100:.0f} cm from the part; "
+                     f"NBV evaluation {v.timings_ms.get('nbv_evaluation', float('nan')):.0f} ms")
+        print(line, flush=True)
+        obs, _, term, trunc, info = env.step(action)
+        step += 1
+        if term or trunc:
             break
-        c = cs.candidates[int(rng.integers(len(cs.candidates)))]
-        env.log_nbv(c.T_base_cam)
-        obs, _, term, _, info = env.step(action_from_poses(c.T_base_cam, T_obj, False))
-        print(f"view {k}: {len(cs.candidates)} feasible candidates in {cs.time_ms:.0f} ms; moved={info['moved']} "
-              f"(IK {info['ik']['time_ms']:.1f} ms, {info['motion'].get('duration_s', 0):.1f} s of arm motion), "
-              f"object pixels {int(obs['mask'].sum())}")
-        save(k, obs)
-    env.step(action_from_poses(obs["camera_pose"], T_obj, True))
     env.close()
-    print(f"\nsaved {len(saved)} images to {args.out.resolve()}/ (view*_rgb/depth/mask/world.png)")
+    err = info["pose_error"]
+    summary = {"seed": chosen_seed, "moves": agent.trace.moves, "success": bool(info["is_success"]),
+               "trans_mm": err["trans_mm"], "rot_deg": err["rot_deg"], "rrd": str(rrd)}
+    print(f"final pose error: {err['trans_mm']:.2f} mm, {err['rot_deg']:.2f} deg after {agent.trace.moves} NBV "
+          f"move(s) -> {'SUCCESS' if summary['success'] else 'FAILURE'} (5 mm / 5 deg)")
+    print(f"saved {len(images)} images to {out.resolve()}/ (view*_rgb/depth/world.png)")
     print(f"rerun recording: {rrd.resolve()}\n  open it with: rerun {rrd}")
+    agent.close()
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--object", default="flange", help="library part name or a CAD file path")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--placement", default="high_entropy", help="placement strategy (random, high_entropy)")
+    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs/demo"))
+    args = ap.parse_args(argv)
+    print("== active pose estimation (ActivePose, embedded assessor) ==")
+    run_estimation_demo(args.object, args.seed, args.out, args.placement)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -61,6 +61,12 @@ class ActivePoseConfig:
     p_amb``, ``L``: NBV budget (moves). ``threads``: imagined views estimated in parallel
     (the estimator's kernels release the GIL). ``seed``: the candidate sampler's seed
     (re-seeded per episode by :meth:`NBVAgent.reset`).
+
+    ``imagine_hypotheses``: 1 (the paper) imagines each candidate at the current best
+    estimate only; ``k > 1`` imagines it under each of the top-``k`` hypotheses whose weight
+    is at least ``min_hypothesis_weight`` of the best one and averages ``H_j`` and
+    ``p_amb_j`` with the renormalised weights (the expected entropy under the posterior;
+    ``k`` times the imagination cost).
     """
 
     K: int = 48
@@ -72,6 +78,8 @@ class ActivePoseConfig:
     L: int = 3
     threads: int = 2
     seed: int = 0
+    imagine_hypotheses: int = 1
+    min_hypothesis_weight: float = 0.1
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
 
@@ -295,12 +303,23 @@ class NBVAgent:
             self._pending = [i for i in self.rng.permutation(len(poses)) if i != j]
             return rec
         t1 = time.perf_counter()
-        rec.candidates = self.score_candidates(poses, T_plan, obs, rec.timings_ms)
+        rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), obs, rec.timings_ms)
         rec.timings_ms["nbv_evaluation"] = (time.perf_counter() - t1) * 1e3
         order = np.argsort([c.score for c in rec.candidates], kind="stable")
         rec.chosen = int(order[0])
         self._pending = [int(i) for i in order[1:]]
         return rec
+
+    def _imagined_poses(self, rec: ViewRecord, T_plan: NDArray) -> list[tuple[NDArray, float]]:
+        """The object poses (base frame) to imagine candidates under, with their weights."""
+        k = self.config.imagine_hypotheses
+        hyp = rec.hypotheses
+        if k <= 1 or rec.T_base_obj is None or hyp is None or not hyp.valid:
+            return [(T_plan, 1.0)]
+        w = np.asarray(hyp.weights, dtype=float)
+        idx = [i for i in np.argsort(-w)[:k] if w[i] >= self.config.min_hypothesis_weight * w.max()]
+        ws = w[idx] / w[idx].sum()
+        return [(rec.T_base_cam @ hyp.poses[i], float(wi)) for i, wi in zip(idx, ws)]
 
     def _agent_qpos(self, obs: dict, T_base_obj: NDArray) -> NDArray:
         """The agent's model state: measured sensing joints, the part at its estimate."""
@@ -323,13 +342,34 @@ class NBVAgent:
                                                       self.config.imagination)
         return im
 
-    def score_candidates(self, poses: Sequence[NDArray], T_base_obj: NDArray, obs: dict,
-                         timings_ms: dict[str, float] | None = None) -> list[CandidateScore]:
+    def score_candidates(self, poses: Sequence[NDArray], T_base_obj: NDArray | list[tuple[NDArray, float]],
+                         obs: dict, timings_ms: dict[str, float] | None = None) -> list[CandidateScore]:
         """Imagine every candidate view and score it (``S = lam * H + (1 - lam) * p_amb``).
 
-        A candidate from which the estimated part would not be visible scores ``H = p = 1``.
-        With ``lam = 0`` the imagined views are not estimated, with ``lam = 1`` not assessed.
+        ``T_base_obj``: the estimate, or a list of ``(pose, weight)`` hypotheses whose
+        imagined ``H`` and ``p_amb`` are averaged with the weights. A candidate from which the
+        part would not be visible scores ``H = p = 1``. With ``lam = 0`` the imagined views are
+        not estimated, with ``lam = 1`` not assessed.
         """
+        hyps = [(np.asarray(T_base_obj, dtype=float), 1.0)] if isinstance(T_base_obj, np.ndarray) else T_base_obj
+        n = len(poses)
+        H = np.zeros(n)
+        p = np.zeros(n)
+        tm: dict[str, float] = {}
+        first: list[ImaginedView] = []
+        for k, (T_obj, w) in enumerate(hyps):
+            Hk, pk, views = self._score_one(poses, T_obj, obs, tm)
+            H += w * Hk
+            p += w * pk
+            if k == 0:
+                first = views
+        if timings_ms is not None:
+            timings_ms.update(tm)
+        S = _fusion(self.config.lam, H, p)
+        return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), first[i].visible,
+                               first[i].crop) for i, T in enumerate(poses)]
+
+    def _score_one(self, poses: Sequence[NDArray], T_base_obj: NDArray, obs: dict, tm: dict[str, float]):
         lam = self.config.lam
         K = obs["intrinsics"]
         intr = K if isinstance(K, CameraIntrinsics) else _intrinsics_of(obs)
@@ -351,12 +391,9 @@ class NBVAgent:
         if vis and lam < 1:
             p[vis] = np.asarray(self.assessor.assess(np.stack([views[i].crop for i in vis])), dtype=float)
         t3 = time.perf_counter()
-        if timings_ms is not None:
-            timings_ms.update({"imagine_renders": (t1 - t0) * 1e3, "imagined_estimates": (t2 - t1) * 1e3,
-                               "imagined_assess": (t3 - t2) * 1e3})
-        S = _fusion(lam, H, p)
-        return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), views[i].visible,
-                               views[i].crop) for i, T in enumerate(poses)]
+        for key, dt in (("imagine_renders", t1 - t0), ("imagined_estimates", t2 - t1), ("imagined_assess", t3 - t2)):
+            tm[key] = tm.get(key, 0.0) + dt * 1e3
+        return H, p, views
 
     def close(self) -> None:
         if self._imagination is not None:
