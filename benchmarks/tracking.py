@@ -1,7 +1,15 @@
 """Active pose tracking in simulation: the paper's Table II layout.
 
-    python -m benchmarks.tracking [--methods pose_servo,world_camera,expert] [--scenarios linear,circular,occlusion,random]
+    python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion] [--scenarios linear,circular,occlusion,random]
         [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 0] [--workers 2] [--out DIR]
+        [--checkpoint checkpoints/diffusion_tracker/pretrained_model]
+
+Methods: ``pose_servo``, ``world_camera`` (the classical baselines), ``diffusion`` (ours: the
+shipped lerobot-train checkpoint executed in the paper's receding-horizon loop, last k_h = 5
+of K = 10 poses, :class:`policies.tracking.diffusion.DiffusionTracker`) and ``expert`` (the
+privileged scripted teleoperator that recorded the demonstrations). With ``diffusion`` the
+run also measures the policy's inference latency per call (DDIM sampling of one horizon;
+one torch thread) and draws the training curve of the checkpoint's ``train.log``.
 
 SR = share of episodes with all N = 200 steps free of pose-loss (the tracker invalid for
 more than 10 consecutive frames, or the part outside the camera's field of view). Trials
@@ -27,9 +35,10 @@ METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "ex
                  "diffusion": "Ours (diffusion)"}
 
 _ENVS: dict = {}
+_TRACKERS: dict = {}
 
 
-def make_policy(method: str, env):
+def make_policy(method: str, env, job: dict | None = None):
     from policies.tracking import PoseServoPolicy, ScriptedExpert, WorldCameraPolicy
 
     if method == "pose_servo":
@@ -38,6 +47,18 @@ def make_policy(method: str, env):
         return WorldCameraPolicy()
     if method == "expert":
         return ScriptedExpert(env)
+    if method == "diffusion":
+        import torch
+
+        from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
+
+        ckpt = str((job or {}).get("checkpoint") or DEFAULT_CHECKPOINT)
+        if ckpt not in _TRACKERS:
+            torch.set_num_threads(1)  # one thread per worker process
+            _TRACKERS[ckpt] = DiffusionTracker(ckpt)
+        tracker = _TRACKERS[ckpt]
+        tracker.seed((job or {}).get("seed", 0))  # paired, reproducible sampling noise per trial
+        return tracker
     raise ValueError(f"unknown method {method!r}; choose from {sorted(METHOD_LABELS)}")
 
 
@@ -52,9 +73,10 @@ def run_one(job: dict) -> dict:
         kwargs = {"tracker_camera": "world"} if job["method"] == "world_camera" else {}
         _ENVS[key] = gym.make(SCENARIO_IDS[job["scenario"]], object=job["object"], **kwargs)
     env = _ENVS[key]
-    policy = make_policy(job["method"], env)
+    policy = make_policy(job["method"], env, job)
     obs, info = env.reset(seed=job["seed"])
     policy.reset(obs, info)
+    calls0 = getattr(policy, "n_calls", None)
     t0 = time.perf_counter()
     steps = 0
     act_s = 0.0
@@ -68,31 +90,89 @@ def run_one(job: dict) -> dict:
             break
     wall = time.perf_counter() - t0
     cause = "" if info["is_success"] else ("left_fov" if not info["in_fov"] else "invalid>10")
-    return {**job, "success": bool(info["is_success"]), "steps": steps, "cause": cause,
-            "env_steps_per_s": steps / max(wall - act_s, 1e-9), "policy_ms": act_s / steps * 1e3}
+    out = {**job, "success": bool(info["is_success"]), "steps": steps, "cause": cause,
+           "env_steps_per_s": steps / max(wall - act_s, 1e-9), "policy_ms": act_s / steps * 1e3}
+    if calls0 is not None:  # a model called once per k_h steps: latency per model call
+        calls = max(policy.n_calls - calls0, 1)
+        out["policy_calls"] = calls
+        out["policy_ms_per_call"] = act_s / calls * 1e3
+    return out
+
+
+def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2) -> dict:
+    """Inference latency (ms) of one diffusion-policy call (denoise one horizon), ``threads`` torch threads."""
+    import torch
+
+    from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
+
+    from .common import time_calls
+
+    torch.set_num_threads(threads)
+    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT)
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(5, 9)).astype(np.float32)
+    e = rng.normal(size=(5, 10)).astype(np.float32)
+    t = time_calls(lambda: tracker.predict_horizon(s, e), n, warmup=3) * 1e3
+    return {"threads": threads, "calls": n, "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90))}
+
+
+def plot_training_curve(log: pathlib.Path, png: pathlib.Path) -> int:
+    """Draw the loss vs epoch of a ``lerobot-train`` log (its ``epch:... loss:...`` lines) to ``png``; returns #points."""
+    import re
+
+    from PIL import Image, ImageDraw
+
+    text = log.read_text(errors="replace").replace("\r", "\n")
+    # lerobot prints "step:1K ... epch:5.00 loss:0.031": the epoch has the finer resolution.
+    pts = sorted({(float(m.group(1)), float(m.group(2)))
+                  for m in re.finditer(r"epch:([0-9.]+) loss:([0-9.]+)", text)})
+    if len(pts) < 2:
+        return len(pts)
+    W, H, m = 640, 400, 60
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    xs = np.array([p[0] for p in pts], float)
+    ys = np.log10(np.array([p[1] for p in pts], float))
+    x0, x1, y0, y1 = 0.0, xs.max(), np.floor(ys.min() * 2) / 2, np.ceil(ys.max() * 2) / 2
+    X = lambda x: m + (x - x0) / max(x1 - x0, 1e-9) * (W - 2 * m)  # noqa: E731
+    Y = lambda y: H - m - (y - y0) / max(y1 - y0, 1e-9) * (H - 2 * m)  # noqa: E731
+    d.rectangle([m, m, W - m, H - m], outline="black")
+    for yy in np.arange(y0, y1 + 1e-9, 0.5):
+        d.line([m, Y(yy), W - m, Y(yy)], fill=(220, 220, 220))
+        d.text((5, Y(yy) - 6), f"{10 ** yy:.3g}", fill="black")
+    for xx in np.linspace(0, x1, 6):
+        d.text((X(xx) - 12, H - m + 5), f"{xx:.1f}", fill="black")
+    d.line([(X(x), Y(y)) for x, y in zip(xs, ys)], fill=(200, 30, 30), width=2)
+    d.text((m, 20), f"lerobot-train loss (epsilon MSE, log scale) vs epoch: {log.name}", fill="black")
+    d.text((W // 2 - 20, H - 25), "epoch", fill="black")
+    png.parent.mkdir(parents=True, exist_ok=True)
+    img.save(png)
+    return len(pts)
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--methods", default="pose_servo,world_camera,expert")
+    ap.add_argument("--methods", default="pose_servo,world_camera,diffusion")
     ap.add_argument("--scenarios", default="linear,circular,occlusion,random")
     ap.add_argument("--objects", default="flange,keyed_shaft,bolt_plate,peg")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
+    ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
     objects = [o for o in args.objects.split(",") if o]
     for m in methods:
-        if m not in METHOD_LABELS or m == "diffusion":
-            ap.error(f"unknown method {m!r}")
+        if m not in METHOD_LABELS:
+            ap.error(f"unknown method {m!r}; choose from {sorted(METHOD_LABELS)}")
     for s in scenarios:
         if s not in SCENARIO_IDS:
             ap.error(f"unknown scenario {s!r}")
     jobs = [
-        {"key": f"{m}|{s}|{o}|{args.seed + i}", "method": m, "scenario": s, "object": o, "seed": args.seed + i}
+        {"key": f"{m}|{s}|{o}|{args.seed + i}", "method": m, "scenario": s, "object": o, "seed": args.seed + i,
+         **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
     results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking")
@@ -123,12 +203,30 @@ def main(argv: list[str] | None = None) -> None:
         row.append(f"{100 * k / len(rs):.1f}")
         rows.append(row)
     steps = [r["env_steps_per_s"] for r in results if r["method"] != "expert"]
+    extra = ""
+    if "diffusion" in methods:
+        from policies.tracking.diffusion import DEFAULT_CHECKPOINT
+
+        ckpt = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT)
+        per_call = [r["policy_ms_per_call"] for r in results if r["method"] == "diffusion" and "policy_ms_per_call" in r]
+        lat = measure_latency(str(ckpt))
+        extra += (f"- diffusion tracker: checkpoint `{ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt}`; "
+                  f"inference latency per call (DDIM, 10 steps, one horizon): median {lat['median_ms']:.1f} ms, "
+                  f"p90 {lat['p90_ms']:.1f} ms over {lat['calls']} calls with {lat['threads']} torch threads "
+                  f"(dedicated run after the trials); inside the trials (1 thread per worker, {args.workers} workers) "
+                  f"median {np.median(per_call):.1f} ms per call, one call per k_h = 5 steps\n")
+        log = ckpt.parent / "train.log"
+        if log.is_file():
+            png = args.out / "tracking_training_curve.png"
+            n = plot_training_curve(log, png)
+            extra += f"- training curve: `{png.name}` ({n} logged points of `{log.name}`)\n"
     intro = (
         "# Active pose tracking (paper Table II layout, simulation)\n\n"
         + provenance("benchmarks.tracking")
         + f"\n- trials: {args.trials} per (method, scenario, object), seeds {args.seed}..{args.seed + args.trials - 1}, "
         "paired across methods\n"
-        f"- env speed (no pixels, excluding policy time): median {np.median(steps):.0f} steps/s\n\n"
+        f"- env speed (no pixels, excluding policy time): median {np.median(steps):.0f} steps/s\n"
+        + extra + "\n"
         "SR (%) per scenario and object; scenario averages with 95% Wilson intervals. "
         "The expert is the privileged scripted teleoperator that records the demonstrations "
         "(it knows the planned motion), shown as a reference, not a baseline.\n"

@@ -30,15 +30,18 @@ TASKS = {
 }
 
 
-def features(image_size: tuple[int, int] = (224, 224)) -> dict[str, dict[str, Any]]:
-    """The LeRobot feature spec of a tracking demonstration."""
-    w, h = image_size
-    return {
+def features(image_size: tuple[int, int] | None = (224, 224)) -> dict[str, dict[str, Any]]:
+    """The LeRobot feature spec of a tracking demonstration (``image_size=None``: no wrist video)."""
+    feats: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": (9,), "names": STATE_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": (10,), "names": STATE_NAMES + ["valid"]},
         "action": {"dtype": "float32", "shape": (9,), "names": STATE_NAMES},
-        "observation.images.wrist": {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
     }
+    if image_size is not None:
+        w, h = image_size
+        feats["observation.images.wrist"] = {"dtype": "video", "shape": (h, w, 3),
+                                             "names": ["height", "width", "channels"]}
+    return feats
 
 
 @dataclass
@@ -50,21 +53,27 @@ class EpisodeOutcome:
 
 
 class DemoRecorder:
-    """Append tracking episodes to a LeRobotDataset at ``root`` (created or resumed)."""
+    """Append tracking episodes to a LeRobotDataset at ``root`` (created or resumed).
+
+    ``image_size=None`` records a state-only dataset (no wrist video; the env may then use
+    ``obs_type="state"``), e.g. for quick training runs.
+    """
 
     def __init__(self, root: str | os.PathLike, repo_id: str = "local/activepose_tracking", fps: int = 10,
-                 image_size: tuple[int, int] = (224, 224)):
+                 image_size: tuple[int, int] | None = (224, 224)):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         self.root = pathlib.Path(root)
         self.repo_id = repo_id
+        self.with_images = image_size is not None
         if (self.root / "meta" / "info.json").is_file():
             self.dataset = LeRobotDataset.resume(repo_id, root=self.root)
         else:
             if self.root.exists() and any(self.root.iterdir()):
                 raise FileExistsError(f"{self.root} exists and is not a LeRobot dataset; choose an empty folder")
             self.dataset = LeRobotDataset.create(repo_id, fps=fps, features=features(image_size), root=self.root,
-                                                 robot_type="dual_panda_activepose", use_videos=True)
+                                                 robot_type="dual_panda_activepose", use_videos=self.with_images)
+        self.with_images = "observation.images.wrist" in self.dataset.features
 
     @property
     def num_episodes(self) -> int:
@@ -77,20 +86,23 @@ class DemoRecorder:
         Failed episodes (pose-loss) are discarded unless ``keep_failed``.
         """
         obs, info = env.reset(seed=seed)
-        if "pixels" not in obs:
-            raise ValueError("record with obs_type='pixels_state' so the wrist images are stored")
+        if self.with_images and "pixels" not in obs:
+            raise ValueError("record with obs_type='pixels_state' so the wrist images are stored "
+                             "(or create the recorder with image_size=None for a state-only dataset)")
         policy.reset(obs, info)
         n = 0
         try:
             while True:
                 action = np.asarray(policy.act(obs), dtype=np.float32)
-                self.dataset.add_frame({
+                frame = {
                     "observation.state": np.asarray(obs["agent_pos"], dtype=np.float32),
                     "observation.environment_state": np.asarray(obs["environment_state"], dtype=np.float32),
                     "action": action,
-                    "observation.images.wrist": obs["pixels"]["wrist"],
                     "task": task,
-                })
+                }
+                if self.with_images:
+                    frame["observation.images.wrist"] = obs["pixels"]["wrist"]
+                self.dataset.add_frame(frame)
                 n += 1
                 obs, _, terminated, truncated, info = env.step(action)
                 if on_step:

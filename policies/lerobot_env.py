@@ -1,0 +1,72 @@
+"""``lerobot-eval`` support: the ActivePose tracking environments as a LeRobot ``EnvConfig``.
+
+    lerobot-eval --env.discover_packages_path=policies.lerobot_env --env.type=activepose \\
+        --env.task=TrackLinear-v0 --policy.path=checkpoints/diffusion_tracker/pretrained_model \\
+        --policy.device=cpu --eval.n_episodes=4 --eval.batch_size=1
+
+``--env.discover_packages_path`` makes LeRobot import this module, which registers the
+``activepose`` env type (and, through :mod:`activepose_envs`, the gymnasium ids). The env's
+``agent_pos`` maps to ``observation.state`` and ``environment_state`` to
+``observation.environment_state``, the dataset features of the recorded demonstrations;
+``info["is_success"]`` is LeRobot's success signal. Note: ``lerobot-eval`` executes a stock
+diffusion checkpoint the LeRobot way (the first ``n_action_steps`` of each horizon); the
+paper's last-``k_h`` execution is :class:`policies.tracking.diffusion.DiffusionTracker`
+(used by ``benchmarks.tracking`` and the demo).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+import activepose_envs  # noqa: F401  (registers the ActivePose/* gymnasium ids)
+
+TASKS = ("TrackLinear-v0", "TrackCircular-v0", "TrackOcclusion-v0", "TrackRandom-v0")
+
+
+@EnvConfig.register_subclass("activepose")
+@dataclass
+class ActivePoseTrackingEnv(EnvConfig):
+    """One ActivePose tracking scenario (``task``) with one part (``object``), state observations."""
+
+    task: str | None = "TrackLinear-v0"
+    fps: int = 10
+    episode_length: int = 200
+    object: str = "flange"
+    tracker: str = "fast"
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(9,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(9,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(10,)),
+        }
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            "action": "action",
+            "agent_pos": "observation.state",
+            "environment_state": "observation.environment_state",
+        }
+    )
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"--env.task must be one of {TASKS}, got {self.task!r}")
+
+    @property
+    def package_name(self) -> str:
+        return "activepose_envs"
+
+    @property
+    def gym_id(self) -> str:
+        return f"ActivePose/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"object": self.object, "tracker": self.tracker, "obs_type": "state",
+                "max_episode_steps": self.episode_length}
+
+
+__all__ = ["ActivePoseTrackingEnv", "TASKS"]

@@ -1,0 +1,221 @@
+"""The diffusion-policy camera tracker (paper Sec. IV-B, Alg. 2) around LeRobot's diffusion model.
+
+Training is LeRobot's own (``scripts/train_tracker.sh`` runs ``lerobot-train --policy.type=
+diffusion``); this module only changes how the trained model is *executed*:
+
+* Observation ``O_t``: the last ``H`` frames of ``observation.state`` (``bTe``, the sensing flange
+  in the base frame) and ``observation.environment_state`` (``bTo`` from the tracker plus its
+  validity), xyz + R6D, exactly the dataset features the model was trained on.
+* The model samples a horizon by DDIM denoising. LeRobot's horizon starts at the oldest observed
+  frame, so the ``K`` future poses ``bTe^{t+1:t+K}`` are ``horizon[H-1 : H-1+K]`` (the action at
+  frame ``t`` is the flange target reached at ``t+1``).
+* Unlike LeRobot's ``select_action`` (the *first* ``n_action_steps``), we keep the *last*
+  ``k_h`` poses ``bTe^{t+K-k_h+1:t+K}``, time-parameterise the path from the current ``bTe``
+  through them over ``k_h`` control periods (uniform in a combined translation + rotation arc
+  length), execute it step by step (the env's IK servos each target) and then replan.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, rotation_log, vec9_to_pose
+
+#: The checkpoint shipped with the project (made by scripts/train_tracker.sh).
+DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion_tracker" / "pretrained_model"
+
+STATE_KEY = "observation.state"
+ENV_KEY = "observation.environment_state"
+
+
+@dataclass(frozen=True)
+class DiffusionTrackerConfig:
+    """Receding-horizon execution (paper defaults: ``H=5, K=10, k_h=5``).
+
+    ``rotation_weight`` (m/rad) weighs rotation against translation in the arc length that
+    time-parameterises the executed segment; ``device`` is where the model runs.
+    """
+
+    history: int = 5  # H
+    prediction_horizon: int = 10  # K
+    executed_tail: int = 5  # k_h
+    rotation_weight: float = 0.1
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.history < 1:
+            raise ValueError(f"history H must be >= 1, got {self.history}")
+        if not 1 <= self.executed_tail <= self.prediction_horizon:
+            raise ValueError(
+                f"executed_tail k_h must be in [1, K={self.prediction_horizon}], got {self.executed_tail}")
+        if self.rotation_weight < 0:
+            raise ValueError(f"rotation_weight must be >= 0, got {self.rotation_weight}")
+
+
+def _interp_pose(T0: NDArray, T1: NDArray, u: float) -> NDArray:
+    """Pose a fraction ``u`` of the way from ``T0`` to ``T1`` (lerp + geodesic slerp)."""
+    w = rotation_log(T0[:3, :3].T @ T1[:3, :3])
+    ang = float(np.linalg.norm(w))
+    R = T0[:3, :3] @ axis_angle_to_matrix(w, u * ang) if ang > 1e-12 else T0[:3, :3]
+    return make_pose(R, (1 - u) * T0[:3, 3] + u * T1[:3, 3])
+
+
+def tail_segment(horizon: NDArray, executed_tail: int) -> NDArray:
+    """The last ``k_h`` poses ``(k_h, 9)`` of a predicted horizon ``(K, 9)`` (Alg. 2, line 7)."""
+    horizon = np.asarray(horizon, dtype=float)
+    if horizon.ndim != 2 or horizon.shape[1] != 9:
+        raise ValueError(f"horizon must have shape (K, 9) (xyz + R6D per pose), got {horizon.shape}")
+    if not 1 <= executed_tail <= len(horizon):
+        raise ValueError(f"executed_tail must be in [1, {len(horizon)}], got {executed_tail}")
+    return horizon[len(horizon) - executed_tail:]
+
+
+def receding_horizon_targets(T_current: NDArray, horizon: NDArray, executed_tail: int,
+                             rotation_weight: float = 0.1) -> NDArray:
+    """Flange targets ``(k_h, 9)`` for the next ``k_h`` control steps (Alg. 2, lines 7-8).
+
+    The path runs from ``T_current`` (4x4) through the last ``k_h`` poses of ``horizon``
+    (``(K, 9)``, xyz + R6D); it is sampled at ``k_h`` instants equally spaced in arc length
+    (translation + ``rotation_weight`` x rotation angle), so the last target is the horizon's
+    final pose ``bTe^{t+K}``.
+    """
+    tail = vec9_to_pose(tail_segment(horizon, executed_tail))
+    way = [np.asarray(T_current, dtype=float)] + list(tail)
+    seg = np.array([np.linalg.norm(b[:3, 3] - a[:3, 3])
+                    + rotation_weight * float(np.linalg.norm(rotation_log(a[:3, :3].T @ b[:3, :3])))
+                    for a, b in zip(way[:-1], way[1:])])
+    total = float(seg.sum())
+    if total < 1e-12:
+        return np.stack([pose_to_vec9(way[-1])] * executed_tail)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    out = []
+    for j in range(1, executed_tail + 1):
+        s = total * j / executed_tail
+        i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
+        u = 1.0 if seg[i] < 1e-12 else float(np.clip((s - cum[i]) / seg[i], 0.0, 1.0))
+        out.append(pose_to_vec9(_interp_pose(way[i], way[i + 1], u)))
+    return np.stack(out)
+
+
+class DiffusionTracker:
+    """A trained LeRobot diffusion policy executed as the paper's receding-horizon tracker.
+
+    ``DiffusionTracker(checkpoint)`` loads ``<checkpoint>/{config.json, model.safetensors,
+    policy_preprocessor.json, ...}`` (a ``pretrained_model`` folder written by ``lerobot-train``).
+    Follows the :class:`~policies.tracking.base.TrackingPolicy` protocol:
+    ``reset(obs, info)`` then ``act(obs) -> (9,)`` flange target each control step.
+    """
+
+    def __init__(self, checkpoint: str | os.PathLike = DEFAULT_CHECKPOINT,
+                 config: DiffusionTrackerConfig = DiffusionTrackerConfig(), seed: int | None = 0):
+        import torch
+        from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+        from lerobot.policies.factory import make_pre_post_processors
+
+        path = pathlib.Path(checkpoint)
+        if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
+            raise FileNotFoundError(
+                f"{path} is not a LeRobot pretrained_model folder (config.json + model.safetensors); "
+                "train one with scripts/train_tracker.sh or use the shipped checkpoints/diffusion_tracker/pretrained_model")
+        self.config = config
+        self.checkpoint = path
+        self.policy = DiffusionPolicy.from_pretrained(path)
+        self.policy.to(config.device)
+        self.policy.eval()
+        pc = self.policy.config
+        H, K = config.history, config.prediction_horizon
+        if pc.n_obs_steps != H:
+            raise ValueError(f"the checkpoint conditions on n_obs_steps={pc.n_obs_steps} frames, config.history={H}")
+        if pc.horizon < H - 1 + K:
+            raise ValueError(f"the checkpoint's horizon {pc.horizon} covers {pc.horizon - H + 1} future poses, "
+                             f"fewer than K={K}")
+        missing = {STATE_KEY, ENV_KEY} - set(pc.input_features)
+        if missing or pc.image_features:
+            raise ValueError(f"expected a state-only policy on {STATE_KEY} + {ENV_KEY}; inputs are "
+                             f"{sorted(pc.input_features)}")
+        self.preprocessor, self.postprocessor = make_pre_post_processors(pc, pretrained_path=str(path))
+        self._torch = torch
+        self._generator = torch.Generator(device=config.device)
+        if seed is not None:
+            self._generator.manual_seed(seed)
+        self._hist: deque = deque(maxlen=H)
+        self._queue: deque = deque()
+        self.last_horizon: NDArray | None = None
+        self.n_calls = 0
+
+    # ------------------------------------------------------------------ model
+    def predict_horizon(self, states: NDArray, env_states: NDArray) -> NDArray:
+        """Denoise the ``K`` future flange poses ``(K, 9)`` from ``H`` frames of history.
+
+        ``states`` ``(H, 9)``: ``bTe`` history, oldest first; ``env_states`` ``(H, 10)``:
+        ``bTo`` + validity history.
+        """
+        torch = self._torch
+        H, K = self.config.history, self.config.prediction_horizon
+        states = np.asarray(states, dtype=np.float32)
+        env_states = np.asarray(env_states, dtype=np.float32)
+        if states.shape != (H, 9) or env_states.shape != (H, 10):
+            raise ValueError(f"history must be ({H}, 9) states and ({H}, 10) environment states, got "
+                             f"{states.shape} and {env_states.shape}")
+        batch = {STATE_KEY: torch.from_numpy(states)[None], ENV_KEY: torch.from_numpy(env_states)[None]}
+        batch = self.preprocessor(batch)
+        with torch.no_grad():
+            model = self.policy.diffusion
+            cond = model._prepare_global_conditioning(
+                {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]})
+            sample = model.conditional_sample(1, global_cond=cond, generator=self._generator)
+            future = sample[:, H - 1:H - 1 + K]
+            future = self.postprocessor(future)
+        self.n_calls += 1
+        return future[0].cpu().numpy().astype(np.float64)
+
+    def seed(self, seed: int) -> None:
+        """Re-seed the diffusion sampling noise (reproducible, paired trials)."""
+        self._generator.manual_seed(int(seed))
+
+    # --------------------------------------------------------------- protocol
+    def reset(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> None:
+        """Start an episode: the history is filled with copies of the first frame (as LeRobot does)."""
+        self._hist.clear()
+        self._queue.clear()
+        frame = self._frame(obs)
+        for _ in range(self.config.history):
+            self._hist.append(frame)
+        self.last_horizon = None
+
+    @staticmethod
+    def _frame(obs: dict[str, Any]) -> tuple[NDArray, NDArray]:
+        try:
+            s = np.asarray(obs["agent_pos"], dtype=np.float64)
+            e = np.asarray(obs["environment_state"], dtype=np.float64)
+        except KeyError as exc:
+            raise KeyError(f"a tracking observation needs 'agent_pos' and 'environment_state', missing {exc}") from None
+        if s.shape != (9,) or e.shape != (10,):
+            raise ValueError(f"agent_pos must be (9,) and environment_state (10,), got {s.shape} and {e.shape}")
+        return s, e
+
+    def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
+        """The flange target for this control step; replans every ``k_h`` steps."""
+        if not self._hist:
+            raise RuntimeError("DiffusionTracker.reset(obs, info) must be called first")
+        frame = self._frame(obs)
+        self._hist.append(frame)
+        if not self._queue:
+            states = np.stack([f[0] for f in self._hist])
+            envs = np.stack([f[1] for f in self._hist])
+            self.last_horizon = self.predict_horizon(states, envs)
+            targets = receding_horizon_targets(vec9_to_pose(frame[0]), self.last_horizon,
+                                               self.config.executed_tail, self.config.rotation_weight)
+            self._queue.extend(targets)
+        return self._queue.popleft()
+
+
+__all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "receding_horizon_targets",
+           "tail_segment"]

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Train the diffusion-policy camera tracker (paper Sec. IV-B) with lerobot-train, offline, on CPU.
+#
+#   scripts/train_tracker.sh [OUTPUT_DIR] [STEPS] [DATASET_ROOT] [extra lerobot-train args...]
+#
+# DATASET_ROOT is a state-only copy of the recorded demonstrations (the wrist video feature
+# removed with lerobot's own tool, so the policy is conditioned on poses only, as in the paper):
+#   lerobot-edit-dataset --repo_id local/activepose_tracking --root data/activepose_tracking \
+#     --new_repo_id local/activepose_tracking_state --new_root data/activepose_tracking_state \
+#     --operation.type remove_feature --operation.feature_names "['observation.images.wrist']"
+#
+# Policy: H = n_obs_steps = 5 frames of (observation.state = bTe, observation.environment_state =
+# bTo + validity), both xyz + R6D. LeRobot's action horizon starts at the oldest observed frame,
+# so K = 10 future poses need horizon = (H - 1) + K = 14, which the one-level U-Net
+# (down_dims=[128], downsampling factor 2) accepts. Epsilon-prediction MSE (Eq. 5), 100 training
+# timesteps, DDIM with 10 steps at inference. ENV is added to the normalisation mapping (LeRobot
+# leaves observation.environment_state unnormalised otherwise). Optimiser: AdamW, batch 40,
+# lr 3e-4 (paper); the paper trains 2,000 epochs (400k steps of 40 frames on 8,000 frames),
+# far beyond these 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
+set -euo pipefail
+OUT=${1:-outputs/train/diffusion_tracker}
+STEPS=${2:-2000}
+ROOT=${3:-data/activepose_tracking_state}
+shift $(( $# < 3 ? $# : 3 ))
+export HF_HUB_OFFLINE=1 WANDB_MODE=disabled OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
+exec "$LEROBOT_TRAIN" \
+  --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
+  --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
+  --policy.n_obs_steps=5 --policy.horizon=14 --policy.n_action_steps=5 --policy.drop_n_last_frames=5 \
+  --policy.down_dims='[128]' --policy.diffusion_step_embed_dim=64 \
+  --policy.noise_scheduler_type=DDIM --policy.num_train_timesteps=100 --policy.num_inference_steps=10 \
+  --policy.prediction_type=epsilon \
+  --policy.normalization_mapping='{"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"}' \
+  --use_policy_training_preset=false \
+  --optimizer.type=adamw --optimizer.lr=3e-4 --optimizer.weight_decay=1e-6 --optimizer.grad_clip_norm=10 \
+  --scheduler.type=diffuser --scheduler.name=cosine --scheduler.num_warmup_steps=200 \
+  --batch_size=40 --steps="$STEPS" --num_workers=2 --seed=1000 \
+  --log_freq=${LOG_FREQ:-100} --save_freq=${SAVE_FREQ:-$STEPS} --env_eval_freq=0 \
+  --wandb.enable=false --job_name=diffusion_tracker --output_dir="$OUT" "$@"

@@ -1,0 +1,131 @@
+"""The diffusion-policy tracker: receding-horizon tail execution, R6D, lerobot-train, shipped checkpoint."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import activepose_envs  # noqa: F401
+from activepose_envs.envs.tracking import TrackingConfig
+from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, rotation_angle, vec9_to_pose
+from policies.tracking.diffusion import (DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig,
+                                         receding_horizon_targets, tail_segment)
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _random_pose(rng: np.random.Generator) -> np.ndarray:
+    return make_pose(axis_angle_to_matrix(rng.normal(size=3), rng.uniform(0, np.pi)), rng.uniform(-0.5, 0.5, 3))
+
+
+def _horizon(rng: np.random.Generator, K: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth horizon of K poses (xyz + R6D) moving away from a start pose."""
+    T0 = _random_pose(rng)
+    axis = rng.normal(size=3)
+    poses = [T0 @ make_pose(axis_angle_to_matrix(axis, 0.05 * (k + 1)), [0.01 * (k + 1), 0.0, 0.0]) for k in range(K)]
+    return T0, np.stack([pose_to_vec9(T) for T in poses])
+
+
+def test_r6d_round_trips_and_projects_network_outputs_to_rotations():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        T = _random_pose(rng)
+        np.testing.assert_allclose(vec9_to_pose(pose_to_vec9(T)), T, atol=1e-12)
+    # A network's R6D output is not orthonormal: it must still decode to a rotation near the intended one.
+    v = pose_to_vec9(T) + np.r_[np.zeros(3), rng.normal(0, 0.02, 6)]
+    R = vec9_to_pose(v)[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    assert np.degrees(rotation_angle(R.T @ T[:3, :3])) < 5.0
+
+
+def test_tail_segment_is_the_last_k_h_poses():
+    rng = np.random.default_rng(1)
+    _, hz = _horizon(rng)
+    np.testing.assert_array_equal(tail_segment(hz, 5), hz[5:])
+    with pytest.raises(ValueError, match="executed_tail"):
+        tail_segment(hz, 11)
+    with pytest.raises(ValueError, match=r"\(K, 9\)"):
+        tail_segment(hz[:, :6], 5)
+
+
+def test_receding_horizon_executes_the_tail_from_the_current_pose():
+    rng = np.random.default_rng(2)
+    T0, hz = _horizon(rng)
+    targets = receding_horizon_targets(T0, hz, 5)
+    assert targets.shape == (5, 9)
+    # It ends at the horizon's final pose bTe^{t+K} ...
+    np.testing.assert_allclose(vec9_to_pose(targets[-1]), vec9_to_pose(hz[-1]), atol=1e-9)
+    # ... and does not depend on the first K - k_h predicted poses (only the tail is executed).
+    hz2 = hz.copy()
+    hz2[:5] = pose_to_vec9(_random_pose(rng))
+    np.testing.assert_allclose(receding_horizon_targets(T0, hz2, 5), targets, atol=1e-12)
+    # The path starts from the current pose: the first step is a fraction of the way to the tail.
+    d_first = np.linalg.norm(targets[0, :3] - T0[:3, 3])
+    d_tail = np.linalg.norm(hz[5, :3] - T0[:3, 3])
+    assert 0 < d_first < d_tail
+    # Monotone progress along the path, every target a valid pose.
+    dist_to_end = [np.linalg.norm(t[:3] - hz[-1, :3]) for t in targets]
+    assert all(a > b for a, b in zip(dist_to_end[:-1], dist_to_end[1:]))
+    for t in targets:
+        R = vec9_to_pose(t)[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+
+
+def test_config_rejects_a_tail_longer_than_the_horizon():
+    with pytest.raises(ValueError, match="k_h"):
+        DiffusionTrackerConfig(prediction_horizon=10, executed_tail=12)
+    assert (DiffusionTrackerConfig().history, DiffusionTrackerConfig().prediction_horizon,
+            DiffusionTrackerConfig().executed_tail) == (5, 10, 5)
+
+
+def _env(scenario: str = "linear", n_steps: int | None = None):
+    cfg = TrackingConfig(n_steps=n_steps) if n_steps else None
+    return gym.make(f"ActivePose/Track{scenario.capitalize()}-v0", object="flange",
+                    **({"config": cfg} if cfg else {}))
+
+
+def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(tmp_path):
+    """scripts/train_tracker.sh (lerobot-train) for a few steps on a dataset recorded here."""
+    from policies.teleop.dataset import DemoRecorder
+    from policies.tracking import ScriptedExpert
+
+    root = tmp_path / "demos"
+    rec = DemoRecorder(root, repo_id="local/tiny", image_size=None)  # state-only
+    env = _env(n_steps=24)
+    for seed in (0, 1):
+        rec.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task="track", keep_failed=True)
+    rec.finalize()
+    out = tmp_path / "train"
+    envvars = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LOG_FREQ": "1"}
+    res = subprocess.run([str(REPO / "scripts" / "train_tracker.sh"), str(out), "2", str(root),
+                          "--batch_size=4", "--num_workers=0"], cwd=REPO, env=envvars,
+                         capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file()
+    tracker = DiffusionTracker(ckpt)
+    obs, info = env.reset(seed=3)
+    tracker.reset(obs, info)
+    for _ in range(6):
+        a = tracker.act(obs)
+        assert a.shape == (9,) and np.all(np.isfinite(a))
+        obs, *_ = env.step(a)
+    assert tracker.n_calls == 2  # one model call per k_h = 5 steps
+    assert tracker.last_horizon.shape == (10, 9)
+
+
+@pytest.mark.skipif(not (DEFAULT_CHECKPOINT / "model.safetensors").is_file(), reason="no shipped checkpoint")
+def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
+    from policies.tracking.demo import run_tracking_demo
+
+    out = run_tracking_demo(scenario="linear", object="flange", seed=0, verbose=False)
+    assert out["success"], out
+    assert out["steps"] == 200
+    ckpt_bytes = sum(f.stat().st_size for f in DEFAULT_CHECKPOINT.iterdir())
+    assert ckpt_bytes <= 20 * 2**20
