@@ -299,15 +299,20 @@ def bar_chart(path: pathlib.Path, groups: list[str], series: list[str], values: 
     img.save(path)
 
 
-def write_results(records: list[dict], methods: list[str], placements: list[str], objects: list[str],
-                  timing: list[dict] | None, out: pathlib.Path, args: argparse.Namespace) -> pathlib.Path:
+def write_results(records: list[dict], placements: list[str], objects: list[str], timing: list[dict] | None,
+                  out: pathlib.Path, args: argparse.Namespace, prov: str) -> pathlib.Path:
+    """Tables from every finished trial of ``records`` (all runs into the same jsonl)."""
+    present = {m for r in records for m in r["methods"]}
+    methods = [m for m in LABELS if m in present]
     by = _collect(records, methods)
     objs = [object_label(o) for o in objects]
     n_trials = {(p, o): len({r["seed"] for r in records if r["placement"] == p and r["object"] == o})
                 for p in placements for o in objs}
     main_methods = [m for m in methods if m in BASE_METHODS]
-    abl_methods = [m for m in methods if m not in BASE_METHODS or m in ("entropy_nbv", "assessor_nbv", "activepose")]
-    header = ["method", "placement"] + objs + ["avg SR [95% CI]", "#NBV"]
+    abl_methods = [m for m in methods if m not in BASE_METHODS]
+    if abl_methods:  # with the lambda = 0 / 0.6 / 1 references
+        abl_methods = [m for m in ("assessor_nbv", "activepose", "entropy_nbv") if m in methods] + abl_methods
+    header = ["method", "placement"] + objs + ["trials", "avg SR [95% CI]", "#NBV"]
     rows, values, cis = [], {}, {}
     for p in placements:
         for m in main_methods:
@@ -319,21 +324,20 @@ def write_results(records: list[dict], methods: list[str], placements: list[str]
             values[(p, m)] = 100 * k / len(allr)
             lo, hi = wilson_interval(k, len(allr))
             cis[(p, m)] = (100 * lo, 100 * hi)
-            rows.append([LABELS[m], p] + cells + [_sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}"])
+            rows.append([LABELS[m], p] + cells + [len(allr), _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}"])
     abl_rows = []
     for p in placements:
         for m in abl_methods:
             allr = [r for o in objs for r in by[(m, p, o)].values()]
             if not allr:
                 continue
-            abl_rows.append([LABELS.get(m, m), p, _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}",
+            abl_rows.append([LABELS.get(m, m), p, len(allr), _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}",
                              f"{np.mean([r['rejected_moves'] for r in allr]):.2f}"])
     intro = "\n".join([
         "# Active pose estimation (paper Tables I, III, IV; simulation)", "",
-        provenance("benchmarks.estimation"),
-        f"- trials: {args.trials} seeds per (object, placement), seeds {args.seed}..{args.seed + args.trials - 1}, "
-        "paired across methods; finished trials per (placement, object): "
-        + ", ".join(f"{p}/{o} {n_trials[(p, o)]}" for p in placements for o in objs),
+        prov,
+        "- trials: seeds 0.. per (object, placement), the same seeds for every method (paired); finished trials "
+        "per (placement, object): " + ", ".join(f"{p}/{o} {n_trials[(p, o)]}" for p in placements for o in objs),
         f"- assessor: {args.assessor}; D435 depth noise on; NBV budget L = 3; M = 12, tau = 0.5, lambda = 0.6",
         f"- objects: {', '.join(objs)} (unseen CAD parts are not in the library: "
         f"{', '.join(o for o, l in zip(objects, objs) if o != l) or 'none'})", "",
@@ -346,7 +350,7 @@ def write_results(records: list[dict], methods: list[str], placements: list[str]
     text = md.read_text()
     if abl_rows:
         text += "\n## Table III: ablations (all objects pooled)\n\n"
-        text += "| method | placement | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|\n"
+        text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
     if timing:
         keys = ["estimate", "imagine_renders", "assess", "candidates", "imagined_estimates", "nbv_evaluation",
@@ -382,6 +386,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     args = ap.parse_args(argv)
+    import activepose_envs  # noqa: F401  (selects MUJOCO_GL, which the provenance names)
+
+    prov = provenance("benchmarks.estimation")  # at the start: the code that runs the trials
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if args.ablations:
         methods += [m for m in (ABLATIONS_VLM if args.assessor == "vlm" else ABLATIONS_EMBEDDED) if m not in methods]
@@ -411,10 +418,16 @@ def main(argv: list[str] | None = None) -> None:
     jobs = [j for j in jobs if j["methods"]]
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
     records = [r for r in load_done(out_jsonl).values() if r["assessor"] == args.assessor
-               and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements
-               and args.seed <= r["seed"] < args.seed + args.trials]
-    timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor) if args.timing else None
-    md = write_results(records, methods, placements, objects, timing, args.out, args)
+               and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
+    timing_path = args.out / "estimation_timing.json"
+    if args.timing:
+        timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor)
+        timing_path.write_text(json.dumps({"provenance": prov, "rows": timing}, indent=1))
+    elif timing_path.is_file():  # Table IV of an earlier --timing run
+        timing = json.loads(timing_path.read_text())["rows"]
+    else:
+        timing = None
+    md = write_results(records, placements, objects, timing, args.out, args, prov)
     print(md.read_text())
 
 
