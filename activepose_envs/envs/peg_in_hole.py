@@ -85,10 +85,11 @@ class PegInHoleConfig:
     min_visible_fraction: float = 0.3  # peg
     socket_min_visible_fraction: float = 0.2
     sensing_max_velocity: float = 2.0  # rad/s
-    manip_max_velocity: float = 1.0  # rad/s
+    manip_max_velocity: float = 1.5  # rad/s
     ik_iterations: int = 3
     pregrasp_height: float = 0.08
     lift_height: float = 0.12
+    carry_hover: float = 0.07  # m: the carry ends with the peg tip this far above the nominal hole mouth
     survey_standoff: float = 0.45  # m: the wrist camera's view of peg and socket during the pick
     grasp_tol: tuple[float, float] = (0.004, 8.0)  # (m, deg): peg in hand vs the planned grasp
     seat: SeatTolerance = field(default_factory=SeatTolerance)
@@ -230,7 +231,7 @@ class PegInHoleEnv(EstimationEnv):
             mujoco.mj_forward(self.model, self.data)
             ok = True
             q = self.data.qpos.copy()
-            for ins in (-0.03, 0.03):
+            for ins in (-cfg.carry_hover, 0.03):
                 T_w_tcp = T_ws @ peg_pose_in_socket(ins) @ T_obj_tcp
                 res = self.manip_ik.solve(invert(self.T_world_mbase) @ T_w_tcp, q)
                 if not res.feasible:
@@ -304,8 +305,12 @@ class PegInHoleEnv(EstimationEnv):
         az0 = float(np.arctan2(h[1], h[0])) if np.linalg.norm(h) > 1e-3 else np.pi / 2
         mid = 0.5 * (T_world_est[:3, 3] + self._socket_prior[:3, 3])
         mid[2] = 0.06
-        for el, daz in ((45, 0), (45, 35), (45, -35), (55, 70), (55, -70), (40, 110), (40, -110), (60, 180)):
-            e, a = np.radians(el), az0 + np.radians(daz)
+        # Azimuths from the far side of the table (x > 0) round to the sensing arm's side
+        # (+y): the manipulation arm comes from the near, -y corner and would hide the peg.
+        azs = np.radians(np.arange(0.0, 141.0, 20.0))
+        azs = azs[np.argsort(np.abs(np.angle(np.exp(1j * (azs - az0)))))]
+        for el, a in [(el, a) for a in azs[:4] for el in (45, 60)] + [(55, a) for a in azs[4:]]:
+            e = np.radians(el)
             d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             res = self.ik.solve(self.T_base_world @ look_at(mid + self.task.survey_standoff * d, mid), self.data.qpos)
             if res.feasible:
@@ -313,6 +318,109 @@ class PegInHoleEnv(EstimationEnv):
                 follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
                 return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg)"
         return "no feasible survey view (the camera stays)"
+
+    def _transfer_configs(self, T_world_est: NDArray) -> list[NDArray]:
+        """Manipulation-arm joint configurations the insertion will pass through, as the
+        robot expects them from its estimate: now (lifted), peg turned upright above the
+        lift point, and hovering over the socket's nominal pose."""
+        T_obj_tcp = invert(T_world_est) @ table_grasp(T_world_est, self.T_world_mbase[:2, 3])
+        T_hover = self._socket_prior @ peg_pose_in_socket(-self.task.carry_hover) @ T_obj_tcp
+        T_up = make_pose(T_hover[:3, :3], 0.5 * (self.T_world_tcp()[:3, 3] + T_hover[:3, 3]))
+        T_up[2, 3] = max(self.T_world_tcp()[2, 3], T_hover[2, 3]) + 0.05
+        T_mb_w = invert(self.T_world_mbase)
+        q = self.data.qpos.copy()
+        out = [q[self.ids.manip_qpos[:7]].copy()]
+        res = self.manip_ik.solve(T_mb_w @ T_up, q)
+        if res.feasible:  # the via point is optional
+            q[self.ids.manip_qpos[:7]] = res.q
+            out.append(res.q)
+        res = self.manip_ik.solve(T_mb_w @ T_hover, q)
+        if not res.feasible:  # once more from the home posture (another IK branch)
+            q_home = q.copy()
+            q_home[self.ids.manip_qpos[:7]] = self.workcell.config.manip_home
+            res = self.manip_ik.solve(T_mb_w @ T_hover, q_home)
+            out = out[:1]
+        if not res.feasible:
+            return out[:1]
+        out.append(res.q)
+        return out
+
+    def _carry(self, T_world_est: NDArray) -> str:
+        """Carry the peg, upright, to the hover pose over the socket's nominal pose (joint-space
+        minimum-jerk moves through a via point above the lift point). Open loop on the
+        estimate: the insertion controller closes the loop on the perceived poses from there."""
+        configs = self._transfer_configs(T_world_est)
+        if len(configs) < 2:
+            return "carry unreachable: the insertion starts from the lift pose"
+        for q in configs[1:]:
+            self._follow_manip(q, speed=0.4)
+        return "ok"
+
+    def _pose_arm_with_peg(self, q_manip: NDArray, T_hand_obj: NDArray) -> None:
+        """Kinematics only: the manipulation arm at ``q_manip`` with the peg in its hand."""
+        ids = self.ids
+        self.data.qpos[ids.manip_qpos[:7]] = q_manip
+        mujoco.mj_kinematics(self.model, self.data)
+        T = self.T_world_hand() @ T_hand_obj
+        a = ids.object_qpos
+        self.data.qpos[a: a + 3] = T[:3, 3]
+        wxyz = np.zeros(4)
+        mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(T[:3, :3]).ravel())
+        self.data.qpos[a + 3: a + 7] = wxyz
+
+    def _tracking_view(self, T_world_est: NDArray) -> dict[str, Any]:
+        """After the lift: the first tracking view of the insertion. Of an azimuth x
+        elevation grid around the held peg (aimed between the peg and the socket's nominal
+        pose), the reachable view that sees the most of the peg in the *worst* of the arm
+        configurations the transfer will pass through (:meth:`_transfer_configs`), with the
+        socket's nominal pose in view. Visibility is ray-cast on the simulated scene; the
+        robot can compute the same from its own arm model and its estimate of the peg."""
+        from ..geometry import look_at
+
+        ids = self.ids
+        q_now, qvel = self.data.qpos.copy(), self.data.qvel.copy()
+        T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
+        configs = self._transfer_configs(T_world_est)
+        peg = self.T_world_obj()[:3, 3]
+        aim = 0.6 * peg + 0.4 * self._socket_prior[:3, 3]
+        K = self.workcell.wrist_intrinsics()
+        best: tuple[float, Any, str] = (-1.0, None, "")
+        for el in (30.0, 45.0, 60.0):
+            for az in np.arange(-20.0, 161.0, 30.0):
+                e, a = np.radians(el), np.radians(az)
+                d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+                self.data.qpos[:] = q_now
+                res = self.ik.solve(self.T_base_world @ look_at(aim + self.task.survey_standoff * d, aim), q_now)
+                if not res.feasible:
+                    continue
+                self.data.qpos[ids.sensing_qpos] = res.q
+                worst = 1.0
+                for q_m in configs:
+                    self._pose_arm_with_peg(q_m, T_hand_obj)
+                    T_wc = make_pose(self.data.site_xmat[ids.wrist_site].reshape(3, 3),
+                                     self.data.site_xpos[ids.wrist_site])
+                    vis = self.peg_tracker.visibility.compute(self.data, T_wc, K)
+                    worst = min(worst, vis.visible_fraction if vis.in_fov else 0.0)
+                # The socket at its nominal pose, seen past the arm in its last configuration.
+                T_true = self.socket.pose(self.data)
+                self.socket.set_pose(self.data, self._socket_prior)
+                mujoco.mj_kinematics(self.model, self.data)
+                sv = self.socket_tracker.visibility.compute(self.data, T_wc, K)
+                self.socket.set_pose(self.data, T_true)
+                sock = sv.visible_fraction if sv.in_fov else 0.0
+                score = min(worst, 0.6) + min(sock, 0.6) + 0.1 * worst
+                if score > best[0]:
+                    best = (score, res.q, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, worst peg visibility "
+                                          f"{worst:.2f} over {len(configs)} transfer configurations, socket "
+                                          f"visibility {sock:.2f}")
+        self.data.qpos[:] = q_now
+        self.data.qvel[:] = qvel
+        mujoco.mj_forward(self.model, self.data)
+        if best[1] is None:
+            return {"view": "no feasible tracking view (the camera stays)"}
+        traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.sensing_qpos], best[1]]))
+        follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
+        return {"view": best[2]}
 
     def _grasp(self, T_base_obj_est: NDArray) -> dict[str, Any]:
         """Pick the peg from its estimated pose (see the module docstring)."""
@@ -399,6 +507,10 @@ class PegInHoleEnv(EstimationEnv):
         self._record["survey_view"] = self._survey_view(self.T_world_base @ T_base_est)
         grasp = self._grasp(T_base_est)
         self._record["grasp"] = grasp
+        if grasp["ok"]:
+            self._record["carry"] = self._carry(self.T_world_base @ T_base_est)
+            if self.tracker_camera == "wrist":
+                self._record["tracking_view"] = self._tracking_view(self.T_world_base @ T_base_est)
         self.socket_tracker.handover(self._socket_prior, self._T_world_socket)
         self.socket_tracker.last = self._socket_prior.copy()
         self._last_force = 0.0

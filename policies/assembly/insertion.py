@@ -6,6 +6,9 @@ analytic position-based servo with a force guard instead: it needs no demonstrat
 deterministic (so Table V compares perception, not policy variance), and it consumes exactly
 what that policy consumes, the tracked peg and socket poses. Each 0.1 s step:
 
+0. Transfer by via points at a safe height (reorient the peg upright, travel over the
+   socket, come down to the hover pose), each approached at most ``max_step`` /
+   ``max_rot_step`` per step.
 1. The grasp offset ``T_tcp_peg`` (peg in the hand, as perceived: ``inv(T_base_tcp) @
    T_base_peg``) and the socket pose are averaged over all valid frames (both are rigid).
 2. The desired peg pose is ``T_base_socket @ peg_pose_in_socket(d)``, with ``d`` the
@@ -41,8 +44,11 @@ class InsertionConfig:
     press: float = 0.0005  # m commanded past the floor
     force_guard: float = 20.0  # N
     max_step: float = 0.025  # m per step
-    max_rot_step: float = 0.2  # rad per step
-    gain: float = 0.6  # fraction of the remaining error per step
+    max_rot_step: float = 0.3  # rad per step
+    safe_height: float = 0.08  # m above the hover pose while turning the peg and travelling
+    #: the env's hand-over carries the peg upright over the socket: start with the final approach
+    start_stage: str = "transfer"
+    via_tol: float = 0.01  # m: a via point counts as reached
 
 
 class _RunningPose:
@@ -70,16 +76,19 @@ class _RunningPose:
 class PoseInsertionController:
     """``reset(obs, info)`` at the hand-over, then ``act(obs) -> T_base_tcp target (9,)``."""
 
+    #: reorient -> travel -> transfer (down to the hover pose, align) -> insert
+    STAGES = ("reorient", "travel", "transfer", "insert")
+
     def __init__(self, config: InsertionConfig = InsertionConfig()):
         self.config = config
-        self.stage = "transfer"
+        self.stage = "reorient"
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> None:
         self._grasp = _RunningPose()
         self._socket = _RunningPose()
         self._prior = vec9_to_pose(np.asarray(obs["socket_state"])[:9])
         self.depth = -self.config.hover
-        self.stage = "transfer"
+        self.stage = self.config.start_stage
         self._hold = vec9_to_pose(obs["tcp_pose"])
 
     def _update(self, obs: dict[str, Any]) -> tuple[bool, bool]:
@@ -107,14 +116,41 @@ class PoseInsertionController:
         lift = 0.0 if seen else cfg.approach_clearance
         T_bp_des = T_bs @ peg_pose_in_socket(self.depth - lift)
         T_bt_des = T_bp_des @ invert(T_tp)
-        if self.stage == "transfer" and seen:
-            dp = np.linalg.norm(T_bt_des[:3, 3] - T_bt[:3, 3])
-            dr = np.degrees(rotation_angle(T_bt[:3, :3].T @ T_bt_des[:3, :3]))
-            if dp <= cfg.align_tol[0] and dr <= cfg.align_tol[1]:
-                self.stage = "insert"
-        target = _step_towards(T_bt, T_bt_des, cfg) if self.stage == "transfer" else T_bt_des
+        if self.stage in ("reorient", "travel", "transfer"):
+            # Via points at a safe height: turn the peg upright where it is, travel over the
+            # socket, then come down to the hover pose (a straight SE(3) line from the pick
+            # would sweep the peg through the table).
+            up = self._up(T_bs)
+            z_safe = T_bt_des[:3, 3] @ up + cfg.safe_height
+            if self.stage == "reorient":
+                via = make_pose(T_bt_des[:3, :3], T_bt[:3, 3] + (z_safe - T_bt[:3, 3] @ up) * up)
+            elif self.stage == "travel":
+                via = make_pose(T_bt_des[:3, :3], T_bt_des[:3, 3] + cfg.safe_height * up)
+            else:
+                via = T_bt_des
+            target = _step_towards(T_bt, via, cfg)
+            dp, dr = _distance(T_bt, via)
+            tol = cfg.align_tol if self.stage == "transfer" else (cfg.via_tol, 3.0)
+            if dp <= tol[0] and dr <= tol[1]:
+                if self.stage == "transfer" and seen:
+                    self.stage = "insert"
+                elif self.stage == "travel":
+                    self.stage = "transfer"
+                elif self.stage == "reorient":
+                    self.stage = "travel"
+        else:
+            target = T_bt_des
         self._hold = target
         return pose_to_vec9(target)
+
+    @staticmethod
+    def _up(T_bs: NDArray) -> NDArray:
+        return T_bs[:3, 2] / np.linalg.norm(T_bs[:3, 2])
+
+
+def _distance(T: NDArray, T_des: NDArray) -> tuple[float, float]:
+    return (float(np.linalg.norm(T_des[:3, 3] - T[:3, 3])),
+            float(np.degrees(rotation_angle(T[:3, :3].T @ T_des[:3, :3]))))
 
 
 def _step_towards(T: NDArray, T_des: NDArray, cfg: InsertionConfig) -> NDArray:

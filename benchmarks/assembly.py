@@ -1,0 +1,142 @@
+"""Peg-in-hole assembly, end to end: the paper's Table V in simulation.
+
+    python -m benchmarks.assembly [--methods fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose]
+        [--trials 20] [--seed 0] [--workers 1] [--out DIR] [--checkpoint PATH] [--activepose-camera diffusion|pose_servo]
+
+Each trial is one ``ActivePose/PegInHole-v0`` episode (:mod:`policies.assembly.methods`): the
+method's estimation agent resolves the peg's pose on the table with the wrist camera, the
+manipulation arm grasps it from that estimate, carries it over the socket and the pose-based
+insertion controller inserts it on the poses the method's camera perceives (the world camera,
+or the wrist camera moved by Pose-Servo / the diffusion tracker). Success = peg seated (tip
+within 2 mm of the hole floor, aligned) with peak contact force below 80 N. Every failed
+trial names its cause (wrong grasp pose, pose-loss, insertion jam, socket out of view,
+timeout). Trials share seeds across methods (paired: trial i has the same peg placement,
+first view, socket pose and noise seeds for every method). Finished trials are appended to
+``<out>/assembly_trials.jsonl``; an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+from collections import Counter
+
+from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
+
+DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
+LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
+          "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)"}
+CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out of view", "timeout")
+
+_CACHE: dict = {}
+
+
+def _setup(method_name: str, job: dict):
+    """Env, estimation agent and camera policy of a method (built once per worker process)."""
+    import gymnasium as gym
+
+    import activepose_envs  # noqa: F401
+    from policies.assembly.methods import METHODS, make_camera_policy, make_estimation_agent
+
+    key = (method_name, job.get("activepose_camera"), job.get("checkpoint"))
+    if key not in _CACHE:
+        m = METHODS[method_name]
+        env = gym.make("ActivePose/PegInHole-v0", tracker_camera=m.tracker_camera, disable_env_checker=True)
+        camera = m.camera
+        if method_name == "activepose" and job.get("activepose_camera"):
+            camera = job["activepose_camera"]
+        if camera == "diffusion":
+            import torch
+
+            torch.set_num_threads(1)
+        agent = make_estimation_agent(m.estimation, env.unwrapped.part, env.unwrapped.workcell.config)
+        _CACHE[key] = (env, agent, make_camera_policy(camera, job.get("checkpoint")), camera)
+    return _CACHE[key]
+
+
+def run_one(job: dict) -> dict:
+    from policies.assembly.methods import run_episode
+
+    env, agent, camera_policy, camera = _setup(job["method"], job)
+    if hasattr(getattr(camera_policy, "tracker", None), "seed"):
+        camera_policy.tracker.seed(job["seed"])  # paired, reproducible diffusion sampling
+    t0 = time.perf_counter()
+    rec = run_episode(env, agent, camera_policy, seed=job["seed"])
+    rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera,
+               agent=type(agent).__name__, wall_s=time.perf_counter() - t0)
+    return rec
+
+
+def summarise(results: list[dict], methods: list[str]) -> tuple[list[str], list[list], list[str]]:
+    header = ["method", "trials", "SR", "95% CI", "estimation SR", "mean #NBV", *CAUSES, "mean peak force (N)",
+              "camera", "s/trial"]
+    rows, failures = [], []
+    for m in methods:
+        rs = [r for r in results if r["method"] == m]
+        if not rs:
+            continue
+        k = sum(r["is_success"] for r in rs)
+        lo, hi = wilson_interval(k, len(rs))
+        causes = Counter(r["failure_cause"] for r in rs if not r["is_success"])
+        rows.append([LABELS.get(m, m), len(rs), k / len(rs), f"[{lo:.2f}, {hi:.2f}]",
+                     sum(r["estimation_success"] for r in rs) / len(rs),
+                     sum(r["nbv_moves"] for r in rs) / len(rs), *[causes.get(c, 0) for c in CAUSES],
+                     sum(r["peak_force_n"] for r in rs) / len(rs), rs[0].get("camera", "?"),
+                     sum(r["wall_s"] for r in rs) / len(rs)])
+        for r in sorted(rs, key=lambda r: r["seed"]):
+            if not r["is_success"]:
+                extra = f" (insertion: {r['insertion_outcome']})" if r.get("insertion_outcome") else ""
+                failures.append(f"| {LABELS.get(m, m)} | {r['seed']} | {r['failure_cause']}{extra} | "
+                                f"{'yes' if r['estimation_success'] else 'no'} | "
+                                f"{(r.get('grasp_error_deg') or 0):.1f} | {r['seat']['insertion_mm']:.1f} | "
+                                f"{'yes' if r['socket_in_world_view'] else 'no'} |")
+    return header, rows, failures
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", default=DEFAULT_METHODS)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
+    ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
+    ap.add_argument("--activepose-camera", default=None, choices=["diffusion", "pose_servo"],
+                    help="override ActivePose's insertion-phase camera policy (default: diffusion)")
+    args = ap.parse_args(argv)
+    from policies.assembly.methods import METHODS
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"unknown method(s) {unknown}; choose from {sorted(METHODS)}")
+    if args.trials < 1:
+        raise SystemExit("--trials must be >= 1")
+    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}", "method": m, "seed": s,
+             "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera}
+            for m in methods for s in range(args.seed, args.seed + args.trials)]
+    results = run_trials(jobs, run_one, args.out / "assembly_trials.jsonl", args.workers, "assembly")
+    header, rows, failures = summarise(results, methods)
+    intro = "\n".join([
+        "# Peg-in-hole assembly (paper Table V, simulation)",
+        "",
+        provenance("benchmarks.assembly"),
+        f"- trials: {args.trials} per method, seeds {args.seed}..{args.seed + args.trials - 1} (paired across methods)",
+        "- env: `ActivePose/PegInHole-v0` (D-peg lying on the table, socket with 1 mm clearance per side at a random "
+        "pose, part of the region outside the world camera's view); SR = seated within 2 mm of the floor, aligned, "
+        "peak contact force < 80 N; 95% Wilson intervals",
+        "- failure-cause columns count the failed trials by their root cause (a wrong grasp pose takes precedence "
+        "over what it then caused in the insertion)",
+    ])
+    write_table("assembly", header, rows, intro, args.out)
+    md = args.out / "assembly.md"
+    with open(md, "a") as f:
+        f.write("\n## Failed trials\n\n| method | seed | cause | estimate within 5 mm / 5 deg | grasp error (deg) | "
+                "insertion (mm) | socket in world view |\n|---|---|---|---|---|---|---|\n")
+        f.write("\n".join(failures) + ("\n" if failures else "(none)\n"))
+    print(md.read_text())
+
+
+if __name__ == "__main__":
+    main()

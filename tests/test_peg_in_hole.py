@@ -1,0 +1,125 @@
+"""ActivePose/PegInHole-v0: contact physics of the 1 mm clearance socket, the perfect-pose
+insertion, the 180-degree-flipped estimate, failure causes, the Estimation-v0 hand-over."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+import activepose_envs  # noqa: F401
+from activepose_envs.envs.estimation import action_from_poses
+from activepose_envs.envs.peg_in_hole import FAILURE_CAUSES, EstimationPhase
+from activepose_envs.geometry import axis_angle_to_matrix, invert, make_pose
+from activepose_envs.insertion import SeatTolerance, SocketFixture, add_socket, seat_state
+from activepose_envs.objects import resolve_object
+from activepose_envs.objects.library import SOCKET_DEPTH, peg_pose_in_socket
+from activepose_envs.workcell import compile_workcell
+from policies.assembly.camera import BothInView
+from policies.assembly.insertion import PoseInsertionController
+from policies.assembly.methods import EstimateOnce, run_episode
+
+#: A seed whose placement, socket pose and views are all regular (paired across the tests).
+SEED = 2
+FLIP = make_pose(axis_angle_to_matrix([0, 0, 1], np.pi))  # 180 deg about the peg axis: the D-flat ambiguity
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("ActivePose/PegInHole-v0", disable_env_checker=True)
+    yield e
+    e.close()
+
+
+def _drop_peg(yaw: float):
+    """Drop the peg 2 mm above the hole mouth, rotated by ``yaw`` about the hole axis; where
+    it comes to rest (:class:`SeatState`)."""
+    peg = resolve_object("peg")
+    wc = compile_workcell(peg.mesh, peg.collision, customize=add_socket)
+    m, d = wc.model, wc.make_data()
+    sock = SocketFixture(m)
+    T_ws = make_pose(np.eye(3), [0.1, -0.25, 0.02])
+    sock.set_pose(d, T_ws)
+    T = T_ws @ make_pose(axis_angle_to_matrix([0, 0, 1], yaw)) @ peg_pose_in_socket(-0.002)
+    a = wc.ids.object_qpos
+    d.qpos[a: a + 3] = T[:3, 3]
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, T[:3, :3].ravel())
+    d.qpos[a + 3: a + 7] = q
+    for _ in range(600):
+        mujoco.mj_step(m, d)
+    b = wc.ids.object_body
+    return seat_state(invert(sock.pose(d)) @ make_pose(d.xmat[b].reshape(3, 3), d.xpos[b]))
+
+
+def test_socket_admits_the_keyed_peg_only():
+    s = _drop_peg(0.0)
+    assert s.insertion == pytest.approx(SOCKET_DEPTH, abs=0.5e-3) and s.tilt_deg < 1.0  # slides to the floor
+    assert s.seated()
+    flipped = _drop_peg(np.pi)  # the D-key stops it at the mouth: it topples off
+    assert not flipped.seated() and flipped.tilt_deg > 30.0
+
+
+def _insert(env, T_est):
+    obs, info = env.reset(seed=SEED)
+    T = info["privileged"]["T_base_obj"] if T_est is None else T_est(info["privileged"]["T_base_obj"])
+    obs, _, terminated, _, info = env.step(action_from_poses(obs["camera_pose"], T, True))
+    ctl, cam = PoseInsertionController(), BothInView()
+    ctl.reset(obs, info)
+    cam.reset(obs, info)
+    while not terminated:
+        obs, _, terminated, truncated, info = env.step({"camera": cam.act(obs), "tcp": ctl.act(obs)})
+        assert not truncated
+    return info
+
+
+def test_perfect_pose_insertion_succeeds(env):
+    info = _insert(env, None)
+    assert info["is_success"], info["failure_cause"]
+    assert info["failure_cause"] is None
+    assert info["grasp"]["ok"] and not info["grasp"]["wrong_pose"]
+    assert info["seat"]["insertion_mm"] >= (SOCKET_DEPTH - SeatTolerance().depth) * 1e3
+    assert info["peak_force"] < SeatTolerance().max_force
+
+
+def test_flipped_estimate_grasps_wrong_and_jams(env):
+    info = _insert(env, lambda T: T @ FLIP)
+    assert not info["is_success"]
+    assert info["failure_cause"] == "wrong grasp pose"
+    assert info["grasp"]["grasp_error_deg"] > 170  # the peg sits rolled by 180 deg in the hand
+    assert info["tracker"]["locked"] and info["tracker"]["offset_rot_deg"] == pytest.approx(180.0, abs=2.0)
+    assert info["insertion_outcome"] == "insertion jam"  # the D-key stops it at the mouth
+    assert info["seat"]["insertion_mm"] < 5.0
+
+
+def test_failure_cause_is_recorded_for_a_missed_grasp(env):
+    obs, info = env.reset(seed=SEED)
+    T = info["privileged"]["T_base_obj"].copy()
+    T[:3, 3] += T[:3, :3] @ [0.0, 0.0, 0.09]  # 9 cm along the peg axis: the fingers close beside it
+    obs, _, terminated, _, info = env.step(action_from_poses(obs["camera_pose"], T, True))
+    assert terminated and not info["is_success"]
+    assert info["failure_cause"] in FAILURE_CAUSES and info["failure_cause"] == "wrong grasp pose"
+    assert not info["grasp"]["ok"]
+
+
+def test_estimation_phase_hands_over_like_estimation_v0(env):
+    """An Estimation-v0 agent (here our estimate-once Fixed-View) drives phase 1 unchanged;
+    the run records the outcome and its cause."""
+    part = env.unwrapped.part
+    rec = run_episode(env, EstimateOnce(part), BothInView(), seed=SEED)
+    assert set(rec) >= {"is_success", "failure_cause", "estimation_success", "grasp_ok", "peak_force_n"}
+    assert rec["is_success"] == (rec["failure_cause"] is None)
+    assert rec["failure_cause"] is None or rec["failure_cause"] in FAILURE_CAUSES
+    wrapped = EstimationPhase(env)
+    obs, info = wrapped.reset(seed=SEED)
+    _, _, terminated, _, info = wrapped.step(action_from_poses(obs["camera_pose"], info["privileged"]["T_base_obj"], True))
+    assert terminated and info["is_success"]  # the estimate was exact
+    assert wrapped.handover is not None and env.unwrapped.phase == "insert"
+
+
+def test_insert_phase_rejects_an_estimation_action(env):
+    obs, info = env.reset(seed=SEED)
+    env.step(action_from_poses(obs["camera_pose"], info["privileged"]["T_base_obj"], True))
+    with pytest.raises(ValueError, match="insert phase"):
+        env.step(action_from_poses(obs["camera_pose"], info["privileged"]["T_base_obj"], True))
