@@ -401,7 +401,8 @@ def main(argv: list[str] | None = None) -> None:
     objects = resolve_objects(args.objects)
     jobs = [{"key": f"{object_label(o)}|{p}|{s}|{args.assessor}|{','.join(methods)}", "object": o, "placement": p,
              "seed": s, "methods": methods, "assessor": args.assessor}
-            for p in placements for o in objects for s in range(args.seed, args.seed + args.trials)]
+            for s in range(args.seed, args.seed + args.trials) for p in placements for o in objects]
+    # Seed-major order: a run stopped early still has about as many trials in every cell.
     # Trials whose methods were already run under another method list are reused per method.
     out_jsonl = args.out / "estimation_trials.jsonl"
     from .common import load_done
