@@ -300,7 +300,7 @@ def bar_chart(path: pathlib.Path, groups: list[str], series: list[str], values: 
 
 
 def write_results(records: list[dict], placements: list[str], objects: list[str], timing: list[dict] | None,
-                  out: pathlib.Path, args: argparse.Namespace, prov: str) -> pathlib.Path:
+                  out: pathlib.Path, args: argparse.Namespace, prov: str, timing_prov: str = "") -> pathlib.Path:
     """Tables from every finished trial of ``records`` (all runs into the same jsonl)."""
     present = {m for r in records for m in r["methods"]}
     methods = [m for m in LABELS if m in present]
@@ -361,7 +361,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
                  "the estimator on the 12 imagined views (2 threads); nbv_evaluation = candidates scored "
                  "(renders + estimates + assessor); arm_motion_step = env.step of the move (IK + simulated "
                  "min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; nbv_cycle = "
-                 "decision + move + new estimate, end to end.\n\n")
+                 "decision + move + new estimate, end to end.\n\n" + timing_prov + "\n\n")
         text += "| object | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 2) + "\n"
         for r in timing:
             text += f"| {r['object']} | {r['n']} | " + " | ".join(
@@ -417,6 +417,11 @@ def main(argv: list[str] | None = None) -> None:
         j["methods"] = missing
         j["key"] = f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
     jobs = [j for j in jobs if j["methods"]]
+    runs_path = args.out / "estimation_runs.json"
+    runs = json.loads(runs_path.read_text()) if runs_path.is_file() else []
+    if jobs:
+        runs.append(prov)
+        runs_path.write_text(json.dumps(runs, indent=1))
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
     records = [r for r in load_done(out_jsonl).values() if r["assessor"] == args.assessor
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
@@ -424,11 +429,16 @@ def main(argv: list[str] | None = None) -> None:
     if args.timing:
         timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor)
         timing_path.write_text(json.dumps({"provenance": prov, "rows": timing}, indent=1))
+        timing_prov = prov
     elif timing_path.is_file():  # Table IV of an earlier --timing run
-        timing = json.loads(timing_path.read_text())["rows"]
+        saved = json.loads(timing_path.read_text())
+        timing, timing_prov = saved["rows"], saved["provenance"]
     else:
-        timing = None
-    md = write_results(records, placements, objects, timing, args.out, args, prov)
+        timing, timing_prov = None, ""
+    md = write_results(records, placements, objects, timing, args.out, args,
+                       "\n".join(["Runs that produced these trials (each appends to estimation_trials.jsonl):", ""]
+                                 + [r.replace("\n", "\n  ").replace("- command", "- command", 1) for r in runs])
+                       if runs else prov, timing_prov)
     print(md.read_text())
 
 
