@@ -72,14 +72,19 @@ def summarise(results: list[dict], methods: list[str]) -> tuple[list[str], list[
     header = ["method", "trials", "SR", "95% CI", "estimation SR", "mean #NBV", *CAUSES, "mean peak force (N)",
               "camera", "s/trial"]
     rows, failures = [], []
-    for m in methods:
-        rs = [r for r in results if r["method"] == m]
-        if not rs:
+    variants = sorted({(r["method"], r.get("camera", "")) for r in results},
+                      key=lambda v: (methods.index(v[0]) if v[0] in methods else 99, v[1]))
+    for m, cam in variants:
+        rs = [r for r in results if r["method"] == m and r.get("camera", "") == cam]
+        if not rs or m not in methods:
             continue
+        label = LABELS.get(m, m)
+        if m == "activepose" and cam != "diffusion":
+            label = f"ActivePose NBV + {cam} (diffusion tracker not used)"
         k = sum(r["is_success"] for r in rs)
         lo, hi = wilson_interval(k, len(rs))
         causes = Counter(r["failure_cause"] for r in rs if not r["is_success"])
-        rows.append([LABELS.get(m, m), len(rs), k / len(rs), f"[{lo:.2f}, {hi:.2f}]",
+        rows.append([label, len(rs), k / len(rs), f"[{lo:.2f}, {hi:.2f}]",
                      sum(r["estimation_success"] for r in rs) / len(rs),
                      sum(r["nbv_moves"] for r in rs) / len(rs), *[causes.get(c, 0) for c in CAUSES],
                      sum(r["peak_force_n"] for r in rs) / len(rs), rs[0].get("camera", "?"),
@@ -87,7 +92,7 @@ def summarise(results: list[dict], methods: list[str]) -> tuple[list[str], list[
         for r in sorted(rs, key=lambda r: r["seed"]):
             if not r["is_success"]:
                 extra = f" (insertion: {r['insertion_outcome']})" if r.get("insertion_outcome") else ""
-                failures.append(f"| {LABELS.get(m, m)} | {r['seed']} | {r['failure_cause']}{extra} | "
+                failures.append(f"| {label} | {r['seed']} | {r['failure_cause']}{extra} | "
                                 f"{'yes' if r['estimation_success'] else 'no'} | "
                                 f"{(r.get('grasp_error_deg') or 0):.1f} | {r['seat']['insertion_mm']:.1f} | "
                                 f"{'yes' if r['socket_in_world_view'] else 'no'} |")

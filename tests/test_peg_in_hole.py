@@ -21,7 +21,7 @@ from policies.assembly.insertion import PoseInsertionController
 from policies.assembly.methods import EstimateOnce, run_episode
 
 #: A seed whose placement, socket pose and views are all regular (paired across the tests).
-SEED = 2
+SEED = 1
 FLIP = make_pose(axis_angle_to_matrix([0, 0, 1], np.pi))  # 180 deg about the peg axis: the D-flat ambiguity
 
 

@@ -30,8 +30,9 @@ the wrist camera, or the world camera with ``tracker_camera="world"``.
 
 The episode ends when the peg is seated (success: tip within ``SeatTolerance.depth`` of
 the hole floor, aligned, peak contact force below ``SeatTolerance.max_force``), on excessive
-force, on pose-loss (more than ``max_invalid`` consecutive invalid peg frames), or after
-``max_insert_steps``. ``info["failure_cause"]`` names the cause of a failure:
+force, on pose-loss (more than ``max_invalid`` consecutive invalid peg frames), when the
+socket has not been tracked after ``socket_wait_steps``, when the peg is pressed against the
+socket without progress for ``jam_steps``, or after ``max_insert_steps``. ``info["failure_cause"]`` names the cause of a failure:
 ``"wrong grasp pose"`` (the peg sits in the hand more than ``grasp_tol`` off the planned
 grasp, or the grasp missed or was unreachable), ``"pose-loss"``, ``"insertion jam"`` (stuck
 in contact short of the floor, or excessive force), ``"socket out of view"`` (the socket
@@ -73,8 +74,8 @@ FAILURE_CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out 
 class PegInHoleConfig:
     """Task settings (metres, degrees, seconds)."""
 
-    #: socket centre region on the table (x0, x1, y0, y1), world frame; the part of it
-    #: with y < -0.23 is outside the world camera's view
+    #: socket centre region on the table (x0, x1, y0, y1), world frame (partly outside the
+    #: world camera's view, see PEG_IN_HOLE_WORKCELL)
     socket_region: tuple[float, float, float, float] = (0.02, 0.22, -0.36, -0.14)
     socket_yaw_deg: tuple[float, float] = (-30.0, 30.0)
     socket_prior_sigma: float = 0.02  # nominal socket position error (m) before it is seen
@@ -98,6 +99,18 @@ class PegInHoleConfig:
     #: a 60 mm fixture is found from its nominal pose (socket_prior_sigma off) when in view
     socket_basin: BasinConfig = field(default_factory=lambda: BasinConfig(0.08, 30.0))
     settle_steps: int = 3  # control steps the peg must stay seated
+    socket_wait_steps: int = 60  # the socket never tracked by then: "socket out of view"
+    jam_steps: int = 30  # pressed this long (> jam_force) without jam_progress deeper: "insertion jam"
+    jam_force: float = 5.0  # N
+    jam_progress: float = 0.0005  # m
+
+
+#: The workcell of this task: the peg's workspace kept clear of the socket region (y > -0.1),
+#: and a world camera mounted closer over the pick area (0.6 m away, like a fixed cell camera
+#: over a fixture) so that part of the socket region lies outside its view, as in the paper:
+#: the socket's centre is in its image for ~85% of the region, the hover pose above it ~65%.
+PEG_IN_HOLE_WORKCELL = WorkcellConfig(workspace=(-0.05, 0.15, -0.06, 0.12), world_cam_eye=(0.40, 0.10, 0.50),
+                                      world_cam_target=(0.05, -0.05, 0.0))
 
 
 @dataclass(frozen=True)
@@ -135,8 +148,7 @@ class PegInHoleEnv(EstimationEnv):
         self.task = config or PegInHoleConfig()
         self.socket_part: Part = make_socket(self.task.clearance)
         place = LyingPlacement() if placement == "lying" else placement
-        # A workcell whose workspace keeps the peg clear of the socket region (y > -0.1).
-        wc = workcell_config or WorkcellConfig(workspace=(-0.05, 0.15, -0.06, 0.12))
+        wc = workcell_config or PEG_IN_HOLE_WORKCELL
         super().__init__(object="peg", placement=place, workcell_config=wc, **kwargs)
         self._init_kwargs.update(placement=placement, tracker_camera=tracker_camera, config=config,
                                  tracker_noise=tracker_noise, workcell_config=workcell_config)
@@ -261,6 +273,7 @@ class PegInHoleEnv(EstimationEnv):
         self._t = 0
         self._invalid_run = 0
         self._seated_run = 0
+        self._depth_history: list[tuple[float, float]] = []
         mujoco.mj_forward(self.model, self.data)
         obs = self._observe()  # the socket now in its place
         info = self._info()
@@ -367,60 +380,109 @@ class PegInHoleEnv(EstimationEnv):
         wxyz = np.zeros(4)
         mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(T[:3, :3]).ravel())
         self.data.qpos[a + 3: a + 7] = wxyz
+        mujoco.mj_kinematics(self.model, self.data)
 
     def _tracking_view(self, T_world_est: NDArray) -> dict[str, Any]:
         """After the lift: the first tracking view of the insertion. Of an azimuth x
-        elevation grid around the held peg (aimed between the peg and the socket's nominal
-        pose), the reachable view that sees the most of the peg in the *worst* of the arm
-        configurations the transfer will pass through (:meth:`_transfer_configs`), with the
-        socket's nominal pose in view. Visibility is ray-cast on the simulated scene; the
+        elevation grid (aimed between the peg's hover pose and the socket's nominal pose), the
+        reachable view, with a collision-free joint path, that sees the most of the peg past
+        the hand in the hover configuration (:meth:`_transfer_configs`) and of the socket. Visibility is ray-cast on the simulated scene; the
         robot can compute the same from its own arm model and its estimate of the peg."""
         from ..geometry import look_at
 
         ids = self.ids
         q_now, qvel = self.data.qpos.copy(), self.data.qvel.copy()
         T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
-        configs = self._transfer_configs(T_world_est)
-        peg = self.T_world_obj()[:3, 3]
+        configs = self._transfer_configs(T_world_est)[-1:]  # where the tracked insertion starts
+        peg = (self._socket_prior @ peg_pose_in_socket(-self.task.carry_hover))[:3, 3]
         aim = 0.6 * peg + 0.4 * self._socket_prior[:3, 3]
         K = self.workcell.wrist_intrinsics()
-        best: tuple[float, Any, str] = (-1.0, None, "")
+        scored: list[tuple[float, Any, str]] = []
+        q_start_home = q_now.copy()
+        q_start_home[ids.sensing_qpos] = self.workcell.config.sensing_home
         for el in (30.0, 45.0, 60.0):
             for az in np.arange(-20.0, 161.0, 30.0):
                 e, a = np.radians(el), np.radians(az)
                 d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-                self.data.qpos[:] = q_now
-                res = self.ik.solve(self.T_base_world @ look_at(aim + self.task.survey_standoff * d, aim), q_now)
-                if not res.feasible:
-                    continue
-                self.data.qpos[ids.sensing_qpos] = res.q
-                worst = 1.0
-                for q_m in configs:
-                    self._pose_arm_with_peg(q_m, T_hand_obj)
-                    T_wc = make_pose(self.data.site_xmat[ids.wrist_site].reshape(3, 3),
-                                     self.data.site_xpos[ids.wrist_site])
-                    vis = self.peg_tracker.visibility.compute(self.data, T_wc, K)
-                    worst = min(worst, vis.visible_fraction if vis.in_fov else 0.0)
-                # The socket at its nominal pose, seen past the arm in its last configuration.
-                T_true = self.socket.pose(self.data)
-                self.socket.set_pose(self.data, self._socket_prior)
-                mujoco.mj_kinematics(self.model, self.data)
-                sv = self.socket_tracker.visibility.compute(self.data, T_wc, K)
-                self.socket.set_pose(self.data, T_true)
-                sock = sv.visible_fraction if sv.in_fov else 0.0
-                score = min(worst, 0.6) + min(sock, 0.6) + 0.1 * worst
-                if score > best[0]:
-                    best = (score, res.q, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, worst peg visibility "
-                                          f"{worst:.2f} over {len(configs)} transfer configurations, socket "
-                                          f"visibility {sock:.2f}")
+                T_view = self.T_base_world @ look_at(aim + self.task.survey_standoff * d, aim)
+                # Two IK branches: from the current posture and from home (a different elbow
+                # may reach the view without crossing the other arm).
+                sols = [r.q for r in (self.ik.solve(T_view, q_now), self.ik.solve(T_view, q_start_home)) if r.feasible]
+                if len(sols) == 2 and np.abs(sols[0] - sols[1]).max() < 0.05:
+                    sols = sols[:1]
+                for q_view in sols:
+                    self.data.qpos[:] = q_now
+                    self.data.qpos[ids.sensing_qpos] = q_view
+                    worst = 1.0
+                    for q_m in configs:
+                        self._pose_arm_with_peg(q_m, T_hand_obj)
+                        T_wc = make_pose(self.data.site_xmat[ids.wrist_site].reshape(3, 3),
+                                         self.data.site_xpos[ids.wrist_site])
+                        vis = self.peg_tracker.visibility.compute(self.data, T_wc, K)
+                        worst = min(worst, vis.visible_fraction if vis.in_fov else 0.0)
+                    # The socket at its nominal pose, seen past the arm in its last configuration.
+                    T_true = self.socket.pose(self.data)
+                    self.socket.set_pose(self.data, self._socket_prior)
+                    mujoco.mj_kinematics(self.model, self.data)
+                    sv = self.socket_tracker.visibility.compute(self.data, T_wc, K)
+                    self.socket.set_pose(self.data, T_true)
+                    sock = sv.visible_fraction if sv.in_fov else 0.0
+                    score = min(worst, sock, 0.6) + 0.05 * (worst + sock)  # both well enough in view
+                    scored.append((score, q_view, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, worst peg "
+                                                  f"visibility {worst:.2f}, socket visibility {sock:.2f}"))
         self.data.qpos[:] = q_now
         self.data.qvel[:] = qvel
         mujoco.mj_forward(self.model, self.data)
-        if best[1] is None:
-            return {"view": "no feasible tracking view (the camera stays)"}
-        traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.sensing_qpos], best[1]]))
-        follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
-        return {"view": best[2]}
+        scored.sort(key=lambda c: -c[0])
+        # The first good view the arm can reach without sweeping through the other arm:
+        # straight in joint space, or through its home posture.
+        q0 = self.data.qpos[ids.sensing_qpos].copy()
+        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
+        for score, q_goal, text in scored:
+            for path in ([q0, q_goal], [q0, q_home, q_goal]):
+                if all(self._sensing_path_free(a, b) for a, b in zip(path[:-1], path[1:])):
+                    traj = JointTrajectory.plan(np.vstack(path))
+                    follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
+                    return {"view": text + (" (via home)" if len(path) == 3 else "")}
+        return {"view": "no collision-free tracking view (the camera stays)"}
+
+    def _sensing_path_free(self, q0: NDArray, q1: NDArray, n: int = 12) -> bool:
+        return self._arm_path_free("sensing", q0, q1, n)
+
+    def _arm_path_free(self, arm_name: str, q0: NDArray, q1: NDArray, n: int = 12) -> bool:
+        """Whether an arm's straight joint path ``q0 -> q1`` stays clear of the rest of the
+        cell (checked on a scratch copy of the state; the held peg moves with the hand)."""
+        if not hasattr(self, "_scratch"):
+            self._scratch = mujoco.MjData(self.model)
+        d = self._scratch
+        arm = self.ik.arm_geoms if arm_name == "sensing" else self.manip_ik.arm_geoms
+        adr = self.ids.sensing_qpos if arm_name == "sensing" else self.ids.manip_qpos[:7]
+        ignore = set(self.ids.object_geoms.tolist()) if arm_name == "manip" else set()
+        T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
+        q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+        for s in np.linspace(0.0, 1.0, n)[1:]:
+            d.qpos[:] = self.data.qpos
+            d.qpos[adr] = q0 + s * (q1 - q0)
+            if arm_name == "manip":
+                mujoco.mj_kinematics(self.model, d)
+                b = self._hand_body
+                T = make_pose(d.xmat[b].reshape(3, 3), d.xpos[b]) @ T_hand_obj
+                a = self.ids.object_qpos
+                d.qpos[a: a + 3] = T[:3, 3]
+                wxyz = np.zeros(4)
+                mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(T[:3, :3]).ravel())
+                d.qpos[a + 3: a + 7] = wxyz
+            d.mocap_pos[:], d.mocap_quat[:] = self.data.mocap_pos, self.data.mocap_quat
+            d.eq_active[:] = self.data.eq_active
+            mujoco.mj_forward(self.model, d)
+            for i in range(d.ncon):
+                c = d.contact[i]
+                g1, g2 = int(c.geom1), int(c.geom2)
+                if g1 in ignore or g2 in ignore:
+                    continue
+                if ((g1 in arm) != (g2 in arm)) and c.dist < 0.0:
+                    return False
+        return True
 
     def _grasp(self, T_base_obj_est: NDArray) -> dict[str, Any]:
         """Pick the peg from its estimated pose (see the module docstring)."""
@@ -508,9 +570,25 @@ class PegInHoleEnv(EstimationEnv):
         grasp = self._grasp(T_base_est)
         self._record["grasp"] = grasp
         if grasp["ok"]:
-            self._record["carry"] = self._carry(self.T_world_base @ T_base_est)
+            T_world_est = self.T_world_base @ T_base_est
             if self.tracker_camera == "wrist":
-                self._record["tracking_view"] = self._tracking_view(self.T_world_base @ T_base_est)
+                # Camera first (the manipulation arm is still over the pick area), carry second;
+                # if the carry would then sweep through the sensing arm, carry first instead.
+                q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
+                view = self._tracking_view(T_world_est)
+                configs = self._transfer_configs(T_world_est)
+                if all(self._arm_path_free("manip", a, b) for a, b in zip(configs[:-1], configs[1:])):
+                    self._record["carry"] = self._carry(T_world_est)
+                else:
+                    traj = JointTrajectory.plan(np.vstack([self.data.qpos[self.ids.sensing_qpos], q_keep]))
+                    follow(self.model, self.data, traj, self.ids.sensing_qpos, self.ids.sensing_act, None,
+                           settle_time=0.2)
+                    self._record["carry"] = self._carry(T_world_est)
+                    view = self._tracking_view(T_world_est)
+                    view["order"] = "carry first"
+                self._record["tracking_view"] = view
+            else:
+                self._record["carry"] = self._carry(T_world_est)
         self.socket_tracker.handover(self._socket_prior, self._T_world_socket)
         self.socket_tracker.last = self._socket_prior.copy()
         self._last_force = 0.0
@@ -608,6 +686,10 @@ class PegInHoleEnv(EstimationEnv):
             cause = None
         elif self._invalid_run > cfg.max_invalid:
             cause = "pose-loss"
+        elif not self.socket_tracker.ever_valid and self._t >= cfg.socket_wait_steps:
+            cause = "socket out of view"
+        elif self._stalled_in_contact(seat):
+            cause = "insertion jam"
         elif self._t >= cfg.max_insert_steps:
             cause = self._timeout_cause(seat)
         info = self._episode_info()
@@ -620,6 +702,17 @@ class PegInHoleEnv(EstimationEnv):
         else:
             info["is_success"] = False
         return obs, (1.0 if info["is_success"] else 0.0), terminated, False, info
+
+    def _stalled_in_contact(self, seat) -> bool:
+        """Jammed: pressed against the socket (> ``jam_force``) without getting deeper by
+        ``jam_progress`` for ``jam_steps`` control steps."""
+        cfg = self.task
+        self._depth_history.append((seat.insertion, self._last_force))
+        h = self._depth_history[-cfg.jam_steps:]
+        if len(h) < cfg.jam_steps:
+            return False
+        return (all(f > cfg.jam_force for _, f in h)
+                and max(d for d, _ in h) - h[0][0] < cfg.jam_progress)
 
     def _timeout_cause(self, seat) -> str:
         if not self.socket_tracker.ever_valid:
@@ -664,4 +757,4 @@ class EstimationPhase(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-__all__ = ["PegInHoleEnv", "PegInHoleConfig", "LyingPlacement", "EstimationPhase", "FAILURE_CAUSES"]
+__all__ = ["PegInHoleEnv", "PegInHoleConfig", "PEG_IN_HOLE_WORKCELL", "LyingPlacement", "EstimationPhase", "FAILURE_CAUSES"]

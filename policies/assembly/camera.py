@@ -21,8 +21,10 @@ from policies.tracking.base import T_C_E
 
 @dataclass(frozen=True)
 class BothInViewConfig:
-    standoff: float = 0.42  # m from the camera to the midpoint (fits ~0.3 m of peg-socket spread)
-    weight_socket: float = 0.5  # where between peg (0) and socket (1) the camera aims
+    #: m from the camera to the aim point; None keeps the hand-over view's distance (the env
+    #: chose that view for its visibility of the peg past the hand)
+    standoff: float | None = None
+    weight_socket: float = 0.4  # where between peg (0) and socket (1) the camera aims (as the env's view)
 
 
 def virtual_target(obs: dict[str, Any], weight_socket: float = 0.5) -> NDArray:
@@ -51,7 +53,8 @@ class BothInView:
             T_be = vec9_to_pose(o["agent_pos"])
             T_bo = vec9_to_pose(o["environment_state"][:9])
             T_co = invert(T_be @ invert(T_C_E)) @ T_bo
-            T_co[:3, 3] = [0.0, 0.0, self.config.standoff]
+            dist = float(np.linalg.norm(T_co[:3, 3])) if self.config.standoff is None else self.config.standoff
+            T_co[:3, 3] = [0.0, 0.0, dist]
             self.tracker.T_c_o_des = T_co
 
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
