@@ -30,6 +30,8 @@ class BothInViewConfig:
 def virtual_target(obs: dict[str, Any], weight_socket: float = 0.5) -> NDArray:
     """The tracking observation's ``environment_state`` for the virtual target (10,)."""
     es, ss = np.asarray(obs["environment_state"], float), np.asarray(obs["socket_state"], float)
+    if weight_socket == 0.0:  # the peg itself, orientation included (what a learned tracker was trained on)
+        return es.copy()
     p = (1 - weight_socket) * vec9_to_pose(es[:9])[:3, 3] + weight_socket * vec9_to_pose(ss[:9])[:3, 3]
     valid = es[9] > 0.5  # the peg's validity gates the servo (the socket may still be unseen)
     return np.concatenate([pose_to_vec9(make_pose(np.eye(3), p)), [1.0 if valid else 0.0]])

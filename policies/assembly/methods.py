@@ -29,7 +29,7 @@ from activepose_envs.envs.estimation import action_from_poses
 from activepose_envs.envs.peg_in_hole import EstimationPhase
 from activepose_envs.geometry import invert
 
-from .camera import BothInView, HoldCamera
+from .camera import BothInView, BothInViewConfig, HoldCamera
 from .insertion import InsertionConfig, PoseInsertionController
 
 
@@ -98,7 +98,9 @@ def make_camera_policy(kind: str, checkpoint: str | None = None):
         except ImportError as e:
             raise RuntimeError(f"the diffusion tracker is not available ({e}); see policies/tracking/diffusion.py") from None
         path = checkpoint or DEFAULT_CHECKPOINT
-        return BothInView(DiffusionTracker(path))
+        # The learned tracker sees the peg's own tracked pose, as in its training data (the
+        # carry leaves the peg hovering over the socket, so the socket is in view with it).
+        return BothInView(DiffusionTracker(path), BothInViewConfig(weight_socket=0.0))
     raise ValueError(f"unknown camera policy {kind!r}; choose world_camera, pose_servo or diffusion")
 
 
