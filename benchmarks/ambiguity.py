@@ -2,13 +2,18 @@
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
 
-Per part (default: the four library parts and an unseen CAD L-bracket with one hole,
-written as an STL in millimetres to a temp dir), on held-out ViewSampler views (seed
-``1000 + S + i``, disjoint from the training seed): AUROC of ``p_amb`` against the
-entropy-derived labels (``H >= label_threshold``), AUROC for predicting that the
-estimator's top hypothesis is wrong (> 5 mm or > 5 deg, plain pose error), calibration
-(expected calibration error over 10 equal-width bins, and a reliability-diagram PNG), the
-median latency of one ``assess`` call on a batch of 12 crops, and the training time.
+Per part (default: the four library parts and two unseen CAD parts written as STLs in
+millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
+ambiguous) and a near-symmetric hexagonal bar whose one small pocket breaks its
+symmetry (:func:`write_hex_bar`), on held-out ViewSampler views (seed ``1000 + S + i``,
+disjoint from the training seed): AUROC of ``p_amb`` against the entropy-derived labels
+(``H >= label_threshold``), AUROC for predicting that the estimator's top hypothesis is
+wrong (> 5 mm or > 5 deg, plain pose error) -- next to the AUROC the estimator's own
+entropy ``H`` reaches on that task (a reference: what the estimate itself knows) --
+calibration (expected calibration error over 10 equal-width bins, and a
+reliability-diagram PNG), the median latency of one ``assess`` call on a batch of 12
+crops (and per crop), and the training time (trained afresh unless ``--reuse``; the
+machine's load average is written beside it).
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
 VLM variants' analogues).  Writes ``ambiguity.md/.csv`` and ``ambiguity_reliability.png``.
@@ -30,6 +35,28 @@ from PIL import Image, ImageDraw
 from .common import RESULTS_DIR, provenance, write_table
 
 LIBRARY = ("flange", "keyed_shaft", "bolt_plate", "peg")
+
+
+def write_hex_bar(path: pathlib.Path) -> pathlib.Path:
+    """A near-symmetric unseen part, as an STL in millimetres: a hexagonal bar (36 mm across
+    flats, 56 mm long) with ONE 12 x 12 mm pocket, 6 mm deep, in one flat, 10 mm from one end.
+    Without the pocket it has the 12 symmetries of a hexagonal prism, so every view that
+    does not show the pocket is ambiguous."""
+    import trimesh
+
+    from activepose_envs.geometry import make_pose
+
+    bar = trimesh.creation.cylinder(radius=36.0 / np.sqrt(3.0), height=56.0, sections=6)  # a vertex at 0 deg
+    a = np.radians(30.0)  # a flat's normal
+    centre = 18.0 * np.array([np.cos(a), np.sin(a), 0.0]) + np.array([0.0, 0.0, 28.0 - 10.0 - 6.0])
+    pocket = trimesh.creation.box([12.0, 12.0, 12.0],
+                                  transform=make_pose(trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3],
+                                                      centre))
+    mesh = trimesh.boolean.difference([bar, pocket], engine="manifold")
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(path)
+    return path
 
 
 def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -92,12 +119,14 @@ def draw_reliability(panels: list[tuple[str, list[tuple[float, float, int]], flo
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--objects", nargs="+", default=None, help="library names or CAD paths (default: library + L-bracket)")
+    ap.add_argument("--objects", nargs="+", default=None,
+                    help="library names or CAD paths (default: library + L-bracket + hex bar)")
     ap.add_argument("--assessor", choices=["embedded", "vlm"], default="embedded")
     ap.add_argument("--views", type=int, default=60, help="held-out evaluation views per part")
     ap.add_argument("--train-views", type=int, default=None, help="override EmbeddedConfig.n_views")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ablations", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
 
@@ -118,7 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.objects is None:
         from .estimator import write_bracket
 
-        objects.append(str(write_bracket(pathlib.Path(tempfile.mkdtemp()) / "l_bracket_mm.stl")))
+        tmp = pathlib.Path(tempfile.mkdtemp())
+        objects += [str(write_bracket(tmp / "l_bracket_mm.stl")), str(write_hex_bar(tmp / "hex_bar_mm.stl"))]
     cfg = EmbeddedConfig()
     if args.train_views is not None:
         cfg = dataclasses.replace(cfg, n_views=args.train_views)
@@ -129,14 +159,17 @@ def main(argv: list[str] | None = None) -> None:
         est = RenderCompareEstimator(part)
         t0 = time.perf_counter()
         if args.assessor == "embedded":
-            model = EmbeddedAssessor.for_part(part, est, cfg)
+            load0 = os.getloadavg()[0]
+            model = EmbeddedAssessor.for_part(part, est, cfg, use_cache=args.reuse)
             train_s = float(model.info.get("train_s", time.perf_counter() - t0))
+            load = 0.5 * (load0 + os.getloadavg()[0])
         else:
             from policies.assessors.vlm import VLMAssessor
 
             cv = canonical_views(part, est, CanonicalConfig())
             model = VLMAssessor(Exemplars(tuple(cv.crops[cv.U]), tuple(cv.crops[cv.A])))
             train_s = float("nan")
+            load = os.getloadavg()[0]
         crops, H, views = render_labelled_views(part, est, args.views, 1000 + args.seed + i, cfg, keep_views=True)
         p = np.asarray(model.assess(crops), float)
         y = H >= cfg.label_threshold
@@ -157,21 +190,23 @@ def main(argv: list[str] | None = None) -> None:
         name = part.name
         panels.append((name, bins, ece))
         fv = [v.feature_visible for v, _ in views]
-        row = [name, len(H), int(y.sum()), int(wrong.sum()), auroc(p[y], p[~y]), auroc(p[wrong], p[~wrong]), ece,
-               float(p.mean()), float(y.mean()), lat_ms, train_s, str(model.info.get("feature_set", "-")),
-               int(model.info.get("n_crops", 0))]
+        row = [name, len(H), int(y.sum()), int(wrong.sum()), auroc(p[y], p[~y]), auroc(p[wrong], p[~wrong]),
+               auroc(H[wrong], H[~wrong]), ece, float(p.mean()), float(y.mean()), lat_ms, lat_ms / 12, train_s,
+               float(model.info.get("fit_s", float("nan"))), bool(model.info.get("canonical_from_cache", False)),
+               round(load, 1), int(model.info.get("n_crops", 0))]
         if None not in fv:
             fv = np.asarray(fv, bool)
-            row.insert(6, auroc(p[~fv], p[fv]))
+            row.insert(7, auroc(p[~fv], p[fv]))
         else:
-            row.insert(6, float("nan"))
+            row.insert(7, float("nan"))
         if abl:
             row += [abl["canonical"][0], abl["canonical"][1], abl["random"][0], abl["random"][1]]
         rows.append(row)
         print(" | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row), flush=True)
     header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
-              "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate", "ms/call (M=12) median",
-              "train s", "feature set", "train crops"]
+              "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
+              "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
+              "load avg (train)", "train crops"]
     if rows and len(rows[0]) > len(header):
         header += ["AUROC ent (2+2 canonical)", "AUROC wrong (2+2 canonical)", "AUROC ent (2+2 random)",
                    "AUROC wrong (2+2 random)"]
@@ -180,12 +215,15 @@ def main(argv: list[str] | None = None) -> None:
         f"Held-out views: {args.views} per part, ViewSampler seed 1000 + {args.seed} + i (training uses seed "
         f"{cfg.seed}), camera 0.3-0.5 m on the upper hemisphere, stable resting poses, D435 depth noise. "
         f"Entropy label: estimator H >= {cfg.label_threshold}. Estimator wrong: top-1 > 5 mm or > 5 deg "
-        "(plain pose error). AUROC feature hidden: ViewSampler's twin rule (n/a without a twin). ECE: 10 "
+        "(plain pose error); (ref: AUROC of H for wrong) is the estimator's own normalised entropy used as that "
+        "predictor, on the same views. AUROC feature hidden: ViewSampler's twin rule (n/a without a twin). ECE: 10 "
         "equal-width bins against the entropy label. Latency: median wall-clock of one assess() call on 12 "
-        "crops (2-core machine shared with other jobs: noisy). Train s: rendering + estimator labelling + "
-        f"fitting for {cfg.n_views} random views + the 48 canonical views (canonical views reused from their "
-        "cache when present), measured when the model was trained (cached afterwards). Reliability diagram: "
-        "ambiguity_reliability.png. NaN = a class is empty (no positives), so the AUROC is undefined.",
+        "crops, and that / 12 (2-core machine shared with other jobs: noisy). Train s: rendering + estimator "
+        f"labelling + fitting for {cfg.n_views} random views + the {cfg.canonical_K} canonical views (canonical "
+        "views reused from their cache when present, see the column), measured in this run unless --reuse; "
+        "'load avg' is the 1-minute load average of this 2-core machine during training (other engineers' jobs: "
+        "above 2 the wall-clock times are inflated). Reliability diagram: ambiguity_reliability.png. NaN = a class "
+        "is empty (no positives), so the AUROC is undefined.",
     ])
     write_table("ambiguity", header, rows, intro, out)
     draw_reliability(panels, out / "ambiguity_reliability.png")

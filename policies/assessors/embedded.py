@@ -53,9 +53,8 @@ from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 CROP_SIZE = 224
 
 
@@ -67,6 +66,14 @@ class EmbeddedConfig:
         n_views: random ViewSampler views rendered and labelled (on top of the 48 canonical ones).
         seed: rng seed of the training views (benchmarks evaluate on another seed).
         label_threshold: ``ambiguous = H >= label_threshold`` (normalised entropy).
+        label_softness: the logistic model is fitted to the soft target
+            ``sigmoid((H - label_threshold) / label_softness)`` (0 = the hard label): views
+            whose entropy sits near the threshold are labelled by a noisy estimator, so they
+            pull less than clear ones.  Calibration and model selection use the hard label.
+        error_label: a random training view whose estimate misses the rendered ground-truth
+            pose by more than ``error_tol`` (metres, degrees; plain pose error) is labelled
+            ambiguous too, whatever its entropy (still self-supervised: the renderer knows
+            the pose).  Off: entropy labels only.
         include_canonical: add the canonical views (with the U/A exemplars).
         canonical_K: how many canonical views (paper: K = 48; smaller only for quick tests).
         exemplars: ``"all"`` (default: every labelled view), ``"canonical"`` (only the 2+2
@@ -81,15 +88,18 @@ class EmbeddedConfig:
         standoff_m / elevation_deg: the ViewSampler ranges of the training views.
     """
 
-    n_views: int = 250
+    n_views: int = 360
     seed: int = 0
     label_threshold: float = 0.15
+    label_softness: float = 0.06
+    error_label: bool = True
+    error_tol: tuple[float, float] = (0.005, 5.0)
     include_canonical: bool = True
     canonical_K: int = 48
     exemplars: str = "all"
     augment_rot90: bool = False
-    feature_sets: tuple[str, ...] = ("invariant", "invariant+polar")
-    l2_grid: tuple[float, ...] = (0.3, 1.0, 3.0)
+    feature_sets: tuple[str, ...] = ("invariant+polar+lbp",)
+    l2_grid: tuple[float, ...] = (3.0, 10.0, 30.0, 100.0)
     calib_folds: int = 4
     standoff_m: tuple[float, float] = (0.3, 0.5)
     elevation_deg: tuple[float, float] = (10.0, 85.0)
@@ -99,6 +109,11 @@ class EmbeddedConfig:
             raise ValueError(f"exemplars must be 'all', 'canonical' or 'random', got {self.exemplars!r}")
         if self.n_views < 0:
             raise ValueError("n_views must be >= 0")
+        if self.label_softness < 0:
+            raise ValueError(f"label_softness must be >= 0 (0 = hard labels), got {self.label_softness}")
+        unknown = [f for f in self.feature_sets if f not in FEATURE_SETS]
+        if unknown or not self.feature_sets:
+            raise ValueError(f"feature_sets must name some of {sorted(FEATURE_SETS)}, got {self.feature_sets!r}")
 
     def digest(self) -> str:
         d = dataclasses.asdict(self)
@@ -135,9 +150,13 @@ _GEO = _geometry()
 
 #: names and sizes of the feature groups, in order (for ``feature_set`` selection)
 FEATURE_GROUPS = (("polar_ori", (_RINGS + 1) * 6), ("ori_fourier", 9), ("ring_intensity", (_RINGS + 1) * 8),
-                  ("ring_edges", 3 * (_RINGS + 1)), ("stats", 3), ("polar_fourier", 2 * _POLAR_RB * _POLAR_H))
-FEATURE_SETS = {"invariant": ("polar_ori", "ori_fourier", "ring_intensity", "ring_edges", "stats"),
-                "invariant+polar": tuple(n for n, _ in FEATURE_GROUPS)}
+                  ("ring_edges", 3 * (_RINGS + 1)), ("stats", 3), ("polar_fourier", 2 * _POLAR_RB * _POLAR_H),
+                  ("lbp", 3 * (_RINGS + 1) * 10))
+_INVARIANT = ("polar_ori", "ori_fourier", "ring_intensity", "ring_edges", "stats")
+FEATURE_SETS = {"invariant": _INVARIANT,
+                "invariant+polar": _INVARIANT + ("polar_fourier",),
+                "invariant+lbp": _INVARIANT + ("lbp",),
+                "invariant+polar+lbp": tuple(n for n, _ in FEATURE_GROUPS)}
 
 
 def _columns(feature_set: str) -> NDArray[np.int64]:
@@ -216,12 +235,73 @@ def _pixel_pass_py(arr, ring, radial):  # pragma: no cover - compiled by numba b
     return g, mag, hist
 
 
+_LBP_RADII = (1, 2, 4)
+_LBP_T = 0.01  # a neighbour counts as brighter when >= centre + this (grey in [0, 1]): flat areas -> code 0 / 8
+_LBP_CODES = 10  # rotation-invariant uniform codes 0..8 (number of brighter neighbours) + 9 = non-uniform
+
+
+def _lbp_offsets() -> NDArray[np.int64]:
+    """(len(_LBP_RADII), 8, 2) integer (dy, dx) of the 8 neighbours on each circle."""
+    out = np.zeros((len(_LBP_RADII), 8, 2), dtype=np.int64)
+    for i, R in enumerate(_LBP_RADII):
+        for k in range(8):
+            a = 2 * np.pi * k / 8
+            out[i, k] = (int(round(-R * np.sin(a))), int(round(R * np.cos(a))))
+    return out
+
+
+def _riu2_table() -> NDArray[np.int64]:
+    """8-bit LBP pattern -> rotation-invariant uniform code: the number of set bits when the
+    circular pattern has <= 2 0/1 transitions, else 9."""
+    lut = np.zeros(256, dtype=np.int64)
+    for p in range(256):
+        b = [(p >> k) & 1 for k in range(8)]
+        trans = sum(b[k] != b[k - 1] for k in range(8))
+        lut[p] = sum(b) if trans <= 2 else 9
+    return lut
+
+
+def _lbp_pass_py(g, ring, offs, t, lut):  # pragma: no cover - compiled by numba below
+    """Ring-wise histograms of rotation-invariant uniform LBP codes (riu2) -> (M, radii, rings, 10).
+    Neighbours outside the image take the nearest edge pixel's value."""
+    M, n = g.shape[0], g.shape[1]
+    R1 = ring.max() + 1
+    nr = offs.shape[0]
+    P = 0
+    for q in range(nr):
+        for k in range(8):
+            P = max(P, abs(offs[q, k, 0]), abs(offs[q, k, 1]))
+    hist = np.zeros((M, nr, R1, 10), np.float64)
+    pad = np.empty((n + 2 * P, n + 2 * P), np.float32)
+    for m in range(M):
+        for i in range(n + 2 * P):
+            si = min(max(i - P, 0), n - 1)
+            for j in range(n + 2 * P):
+                pad[i, j] = g[m, si, min(max(j - P, 0), n - 1)]
+        for i in range(n):
+            for j in range(n):
+                c = g[m, i, j] + t
+                r = ring[i, j]
+                for q in range(nr):
+                    pat = 0
+                    for k in range(8):
+                        if pad[i + P + offs[q, k, 0], j + P + offs[q, k, 1]] >= c:
+                            pat |= 1 << k
+                    hist[m, q, r, lut[pat]] += 1.0
+    return hist
+
+
 try:
     import numba as _numba
 
     _pixel_pass = _numba.njit(cache=True, nogil=True)(_pixel_pass_py)
+    _lbp_pass = _numba.njit(cache=True, nogil=True)(_lbp_pass_py)
 except Exception:  # pragma: no cover - numba missing: slow pure-Python fallback
     _pixel_pass = _pixel_pass_py
+    _lbp_pass = _lbp_pass_py
+
+_LBP_OFFS = _lbp_offsets()
+_LBP_LUT = _riu2_table()
 
 
 def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDArray[np.float64]:
@@ -259,30 +339,48 @@ def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDA
         F = np.abs(np.fft.rfft(v.reshape(M, _POLAR_R, _POLAR_A), axis=2))[:, :, :_POLAR_H] / _POLAR_A
         F = F.reshape(M, _POLAR_RB, _POLAR_R // _POLAR_RB, _POLAR_H).mean(axis=2)
         pf.append(np.log1p(10 * F).reshape(M, -1))
-    return np.concatenate([polar, fmag, inten, *edges, stats, *pf], axis=1)
+    lbp = _lbp_pass(g, _GEO["ring"].reshape(_FEAT_RES, _FEAT_RES), _LBP_OFFS, _LBP_T, _LBP_LUT)
+    lbp = (lbp / _GEO["ring_px"][None, None, :, None]).reshape(M, -1)
+    return np.concatenate([polar, fmag, inten, *edges, stats, *pf, lbp], axis=1)
 
 
 # ----------------------------------------------------------------------------- logistic model
 
 
-def _fit_logreg(X: NDArray, y: NDArray, l2: float, w: NDArray | None = None) -> NDArray:
-    """Weighted L2 logistic regression (bias unpenalised) -> coefficients (F + 1,)."""
+def _fit_logreg(X: NDArray, y: NDArray, l2: float, w: NDArray | None = None, max_iter: int = 50) -> NDArray:
+    """Weighted L2 logistic regression (bias unpenalised; ``y`` may be soft targets in [0, 1])
+    -> coefficients (F + 1,).  Damped Newton steps with backtracking: the problem is small
+    (a few hundred features and crops) and strictly convex, so this converges in ~10 steps,
+    far faster than a quasi-Newton solver on a busy machine."""
     N, F = X.shape
-    w = np.ones(N) if w is None else w
+    w = np.ones(N) if w is None else np.asarray(w, dtype=float)
     Xb = np.column_stack([X, np.ones(N)])
     sw = w.sum()
+    reg = np.full(F + 1, l2 / N)
+    reg[F] = 0.0
 
-    def fg(beta: NDArray) -> tuple[float, NDArray]:
+    def loss(beta: NDArray) -> float:
         z = Xb @ beta
-        # log(1 + e^z) - y z, stable
-        loss = np.sum(w * (np.logaddexp(0.0, z) - y * z)) / sw + 0.5 * l2 / N * beta[:F] @ beta[:F]
-        p = 0.5 * (1 + np.tanh(0.5 * z))
-        grad = Xb.T @ (w * (p - y)) / sw
-        grad[:F] += l2 / N * beta[:F]
-        return loss, grad
+        return float(np.sum(w * (np.logaddexp(0.0, z) - y * z)) / sw + 0.5 * beta @ (reg * beta))
 
-    res = minimize(fg, np.zeros(F + 1), jac=True, method="L-BFGS-B", options={"maxiter": 300})
-    return res.x
+    beta = np.zeros(F + 1)
+    f = loss(beta)
+    for _ in range(max_iter):
+        p = _sigmoid(Xb @ beta)
+        grad = Xb.T @ (w * (p - y)) / sw + reg * beta
+        hess = (Xb * (w * p * (1 - p) / sw)[:, None]).T @ Xb + np.diag(reg + 1e-9)
+        step = np.linalg.solve(hess, grad)
+        t = 1.0
+        while True:
+            cand = beta - t * step
+            fc = loss(cand)
+            if fc <= f - 1e-4 * t * grad @ step or t < 1e-6:
+                break
+            t *= 0.5
+        beta, f_old, f = cand, f, fc
+        if f_old - f < 1e-9 * max(1.0, abs(f)):
+            break
+    return beta
 
 
 def _sigmoid(z: NDArray) -> NDArray:
@@ -296,19 +394,11 @@ def _balanced_weights(y: NDArray) -> NDArray:
 
 
 def _platt(z: NDArray, y: NDArray) -> tuple[float, float]:
-    """Platt scaling p = sigmoid(a z + b) with Platt's smoothed targets."""
+    """Platt scaling p = sigmoid(a z + b) with Platt's smoothed targets (a 2-parameter logistic fit)."""
     n_pos, n_neg = y.sum(), (1 - y).sum()
     t = np.where(y > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
-
-    def fg(ab: NDArray) -> tuple[float, NDArray]:
-        s = ab[0] * z + ab[1]
-        p = _sigmoid(s)
-        loss = np.sum(np.logaddexp(0.0, s) - t * s)
-        r = p - t
-        return loss, np.array([np.sum(r * z), np.sum(r)])
-
-    res = minimize(fg, np.array([1.0, 0.0]), jac=True, method="L-BFGS-B")
-    return float(res.x[0]), float(res.x[1])
+    ab = _fit_logreg(np.asarray(z, dtype=float)[:, None], t, 0.0)
+    return float(ab[0]), float(ab[1])
 
 
 # ----------------------------------------------------------------------------- assessor
@@ -431,16 +521,15 @@ def cache_path(part, config: EmbeddedConfig) -> pathlib.Path:
     return cache_root() / f"{part.content_hash[:16]}-{config.digest()}-v{CACHE_VERSION}.npz"
 
 
-def render_labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig = EmbeddedConfig(),
-                          keep_views: bool = False):
-    """``n`` random ViewSampler views -> (crops (n', 224, 224, 3), entropies, views or None).
-    Views with an empty mask or an invalid estimate are dropped (invalid = no pose: H = 1 would be
+def _labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig):
+    """Yield (crop, entropy, top-1 wrong, view, hypotheses) for ``n`` random ViewSampler views,
+    skipping views with an empty mask or an invalid estimate (invalid = no pose: H = 1 would be
     an artefact of the estimator, not of what the image shows)."""
+    from activepose_envs.geometry import pose_error
     from activepose_envs.perception.crops import object_crop
     from activepose_envs.perception.views import ViewSampler
 
     rng = np.random.default_rng(seed)
-    crops, H, views = [], [], []
     with ViewSampler(part, standoff_m=config.standoff_m, elevation_deg=config.elevation_deg) as vs:
         for _ in range(n):
             v = vs.sample(rng)
@@ -449,12 +538,36 @@ def render_labelled_views(part, estimator, n: int, seed: int, config: EmbeddedCo
             hyp = estimator.estimate(v.obs)
             if not hyp.valid:
                 continue
-            crops.append(object_crop(v.obs.rgb, v.obs.mask, CROP_SIZE))
-            H.append(float(hyp.entropy))
-            if keep_views:
-                views.append((v, hyp))
-    arr = np.stack(crops) if crops else np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.uint8)
-    return arr, np.asarray(H, dtype=float), (views if keep_views else None)
+            dt, dr = pose_error(hyp.best, v.T_cam_obj)
+            wrong = dt > config.error_tol[0] or dr > config.error_tol[1]
+            yield object_crop(v.obs.rgb, v.obs.mask, CROP_SIZE), float(hyp.entropy), bool(wrong), v, hyp
+
+
+def _stack(crops: list) -> NDArray[np.uint8]:
+    return np.stack(crops) if crops else np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.uint8)
+
+
+def render_labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig = EmbeddedConfig(),
+                          keep_views: bool = False):
+    """``n`` random ViewSampler views -> (crops (n', 224, 224, 3), entropies, [(view, hypotheses)] or None).
+    Views with an empty mask or an invalid estimate are dropped."""
+    crops, H, views = [], [], []
+    for crop, h, _, v, hyp in _labelled_views(part, estimator, n, seed, config):
+        crops.append(crop)
+        H.append(h)
+        if keep_views:
+            views.append((v, hyp))
+    return _stack(crops), np.asarray(H, dtype=float), (views if keep_views else None)
+
+
+def render_training_views(part, estimator, n: int, seed: int, config: EmbeddedConfig = EmbeddedConfig()):
+    """``n`` random views -> (crops, entropies, top-1 wrong (bool)); the views themselves are not kept."""
+    crops, H, W = [], [], []
+    for crop, h, wrong, _, _ in _labelled_views(part, estimator, n, seed, config):
+        crops.append(crop)
+        H.append(h)
+        W.append(wrong)
+    return _stack(crops), np.asarray(H, dtype=float), np.asarray(W, dtype=bool)
 
 
 def _rot90_augment(crops: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -463,8 +576,14 @@ def _rot90_augment(crops: NDArray[np.uint8]) -> NDArray[np.uint8]:
 
 def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: EmbeddedConfig = EmbeddedConfig(),
                    seed: int = 0) -> EmbeddedAssessor:
-    """Fit the logistic model + Platt scaling on labelled crops (labels: ``H >= label_threshold``)."""
-    y0 = (np.asarray(entropies) >= config.label_threshold).astype(float)
+    """Fit the logistic model + Platt scaling on labelled crops (labels: ``H >= label_threshold``,
+    soft targets per ``config.label_softness``)."""
+    Hs = np.asarray(entropies, dtype=float)
+    y0 = (Hs >= config.label_threshold).astype(float)
+    if config.label_softness > 0:
+        t0 = _sigmoid((Hs - config.label_threshold) / config.label_softness)
+    else:
+        t0 = y0
     n = len(y0)
     info: dict = {"n_crops": int(n), "n_ambiguous": int(y0.sum())}
     if n == 0 or y0.sum() == 0 or y0.sum() == n:
@@ -476,10 +595,10 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
     if config.augment_rot90:
         X_all = np.concatenate([X0] + [crop_features(np.ascontiguousarray(np.rot90(crops, k, axes=(1, 2))))
                                        for k in (1, 2, 3)])
-        y = np.tile(y0, 4)
+        y, t = np.tile(y0, 4), np.tile(t0, 4)
         groups = np.tile(groups, 4)
     else:
-        X_all, y = X0, y0
+        X_all, y, t = X0, y0, t0
     small = min(y0.sum(), n - y0.sum()) < config.calib_folds or n < 20
     if small:
         # ablations (2+2 exemplars): strong L2, no held-out data to calibrate on
@@ -506,7 +625,7 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
             for k in range(config.calib_folds):
                 tr, te = fold_x != k, fold_x == k
                 mu, sd = X[tr].mean(axis=0), X[tr].std(axis=0) + 1e-6
-                c = _fit_logreg((X[tr] - mu) / sd, y[tr], l2, _balanced_weights(y[tr]))
+                c = _fit_logreg((X[tr] - mu) / sd, t[tr], l2, _balanced_weights(y[tr]))
                 z[te] = ((X[te] - mu) / sd) @ c[:-1] + c[-1]
             a, b = _platt(z, y)
             p = np.clip(_sigmoid(a * z + b), 1e-6, 1 - 1e-6)
@@ -517,7 +636,7 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
     cols = _columns(fs)
     X = X_all[:, cols]
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
-    coef = _fit_logreg((X - mean) / scale, y, l2, _balanced_weights(y))
+    coef = _fit_logreg((X - mean) / scale, t, l2, _balanced_weights(y))
     info.update(feature_set=fs, l2=l2, oof_logloss=float(ll), platt=[a, b])
     return EmbeddedAssessor(mean, scale, coef, (a, b), config, info, columns=cols)
 
@@ -529,6 +648,7 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
     t0 = time.perf_counter()
     cv = canonical_views(part, estimator, CanonicalConfig(K=config.canonical_K))
     rng = np.random.default_rng(config.seed)
+    wrong = np.zeros(0, dtype=bool)
     if config.exemplars == "canonical":
         idx = np.r_[cv.U, cv.A]
         crops, H = cv.crops[idx], np.r_[np.zeros(len(cv.U)), np.ones(len(cv.A))]
@@ -542,7 +662,10 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
         crops, H = cv.crops[idx], np.r_[np.zeros(len(lo)), np.ones(len(hi))]
         src = np.ones(len(idx), dtype=np.int64)
     else:
-        crops, H, _ = render_labelled_views(part, estimator, config.n_views, config.seed, config)
+        crops, H, wrong = render_training_views(part, estimator, config.n_views, config.seed, config)
+        if config.error_label:
+            # a missed pose is labelled ambiguous (just above the threshold when its H is lower)
+            H = np.where(wrong, np.maximum(H, config.label_threshold + 2 * config.label_softness + 0.05), H)
         src = np.zeros(len(H), dtype=np.int64)
         if config.include_canonical:
             ok = cv.crops.reshape(len(cv.crops), -1).max(axis=1) > 0
@@ -554,14 +677,16 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
             Hc[cv.A] = np.maximum(Hc[cv.A], config.label_threshold)
             Hc[cv.U] = np.minimum(Hc[cv.U], 0.0)
             H[len(H) - int(ok.sum()):] = Hc[ok]
+    t_fit = time.perf_counter()
     model = fit_from_crops(crops, H, config, seed=config.seed)
     EmbeddedAssessor.trainings += 1
     model.train_s = time.perf_counter() - t0
-    model.info.update(part=getattr(part, "name", "?"), train_s=model.train_s,
+    model.info.update(part=getattr(part, "name", "?"), train_s=model.train_s, fit_s=time.perf_counter() - t_fit,
+                      n_wrong=int(wrong.sum()) if config.exemplars == "all" else 0,
                       canonical_from_cache=bool(cv.from_cache), n_canonical=int((src == 1).sum()))
     model.training_data = TrainingData(crops, H, src)
     return model
 
 
 __all__ = ["FEATURE_SETS", "EmbeddedAssessor", "EmbeddedConfig", "cache_path", "crop_features", "fit_from_crops",
-           "render_labelled_views", "train_embedded"]
+           "render_labelled_views", "render_training_views", "train_embedded"]
