@@ -16,17 +16,25 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
 2. The estimator runs on each view; its normalised entropy ``H`` is the label:
    ``ambiguous = H >= label_threshold`` (default 0.15 -- the library's feature-hidden views
    sit at H ~ 0.27 (flange) to 0.92 (keyed shaft) while feature-visible ones are ~0; a
-   threshold of 0.5 would leave the flange and peg with almost no positives).  No human labels.
-3. Features of each crop (:func:`crop_features`, 193 numbers, < 1 ms per crop):
+   threshold of 0.5 would leave the flange and peg with almost no positives).  The
+   logistic model is fitted to the soft target ``sigmoid((H - 0.15) / 0.06)`` (labels near
+   the threshold are noisy), and a random view whose estimate misses the rendered
+   ground-truth pose (> 5 mm or > 5 deg) is labelled ambiguous too (``error_label``).
+   No human labels.
+3. Features of each crop (:func:`crop_features`, 343 numbers, ~2 ms per crop):
    features invariant to the camera roll (the label does not depend on it): a polar
    gradient-orientation histogram (orientation relative to the radial direction x radial
    rings), the Fourier magnitude of the global orientation histogram, ring-wise intensity
-   histograms and edge densities, and a polar Fourier descriptor (|FFT| along the angle of
-   the intensity and gradient magnitude sampled on a polar grid).  Grid HOG and grayscale
-   thumbnails were tried first and generalised worse (held-out AUROC ~0.5-0.65 on the
-   flange with 150 views): they are not invariant to the random roll.
-4. An L2-regularised logistic regression on the standardised features (L-BFGS, classes
-   balanced), with its feature subset and regularisation picked by out-of-fold log-loss, then **Platt-calibrated**
+   histograms and edge densities, a polar Fourier descriptor (|FFT| along the angle of
+   the intensity and gradient magnitude sampled on a polar grid), and ring-wise histograms
+   of rotation-invariant uniform local binary patterns (LBP riu2, radii 1, 2, 4 px at
+   112 x 112) -- local corner/edge/step patterns such as a notch, keyway or pocket leave.
+   Grid HOG and grayscale thumbnails were tried first and generalised worse (held-out
+   AUROC ~0.5-0.65 on the flange with 150 views): they are not invariant to the random
+   roll.  A small CNN (4 conv layers, 64 x 64 input, rotation augmentation) matched the
+   hand features on the hex bar with 500 views but needed minutes to train on 2 busy cores.
+4. An L2-regularised logistic regression on the standardised features (damped Newton,
+   classes balanced), with its feature subset and regularisation picked by out-of-fold log-loss, then **Platt-calibrated**
    on out-of-fold decision values (``calib_folds``-fold, grouped by view so augmented
    copies never straddle folds) so that ``tau = 0.5`` is a meaningful threshold.
 
@@ -48,6 +56,7 @@ import json
 import os
 import pathlib
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -304,6 +313,28 @@ _LBP_OFFS = _lbp_offsets()
 _LBP_LUT = _riu2_table()
 
 
+_RING2D = _GEO["ring"].reshape(_FEAT_RES, _FEAT_RES)
+_RADIAL2D = _GEO["radial"].reshape(_FEAT_RES, _FEAT_RES)
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _passes(arr: NDArray[np.uint8]) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    g, mag, hist = _pixel_pass(arr, _RING2D, _RADIAL2D)
+    return g, mag, hist, _lbp_pass(g, _RING2D, _LBP_OFFS, _LBP_T, _LBP_LUT)
+
+
+def _compiled_passes(arr: NDArray[np.uint8]) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The per-pixel passes; batches of >= 4 crops are split over two threads (numba releases the GIL)."""
+    global _POOL
+    if len(arr) < 4 or (os.cpu_count() or 1) < 2:
+        return _passes(arr)
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="embedded-assessor")
+    h = len(arr) // 2
+    parts = list(_POOL.map(_passes, (arr[:h], arr[h:])))
+    return tuple(np.concatenate([a[k] for a in parts]) for k in range(4))  # type: ignore[return-value]
+
+
 def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDArray[np.float64]:
     """Roll-invariant image features of a batch of 224x224 RGB crops -> (M, 193).
 
@@ -318,8 +349,7 @@ def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDA
     """
     arr = np.ascontiguousarray(_validate(crops))
     M = arr.shape[0]
-    g, mag2d, hist = _pixel_pass(arr, _GEO["ring"].reshape(_FEAT_RES, _FEAT_RES),
-                                 _GEO["radial"].reshape(_FEAT_RES, _FEAT_RES))
+    g, mag2d, hist, lbp = _compiled_passes(arr)
     R1 = _RINGS + 1
     total = hist[:, :1] + 1e-6
     polar = hist[:, 1:1 + R1 * 6] / total
@@ -339,7 +369,6 @@ def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDA
         F = np.abs(np.fft.rfft(v.reshape(M, _POLAR_R, _POLAR_A), axis=2))[:, :, :_POLAR_H] / _POLAR_A
         F = F.reshape(M, _POLAR_RB, _POLAR_R // _POLAR_RB, _POLAR_H).mean(axis=2)
         pf.append(np.log1p(10 * F).reshape(M, -1))
-    lbp = _lbp_pass(g, _GEO["ring"].reshape(_FEAT_RES, _FEAT_RES), _LBP_OFFS, _LBP_T, _LBP_LUT)
     lbp = (lbp / _GEO["ring_px"][None, None, :, None]).reshape(M, -1)
     return np.concatenate([polar, fmag, inten, *edges, stats, *pf, lbp], axis=1)
 
