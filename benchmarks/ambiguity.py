@@ -203,30 +203,36 @@ def main(argv: list[str] | None = None) -> None:
             row += [abl["canonical"][0], abl["canonical"][1], abl["random"][0], abl["random"][1]]
         rows.append(row)
         print(" | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row), flush=True)
-    header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
-              "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
-              "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
-              "load avg (train)", "train crops"]
-    if rows and len(rows[0]) > len(header):
-        header += ["AUROC ent (2+2 canonical)", "AUROC wrong (2+2 canonical)", "AUROC ent (2+2 random)",
-                   "AUROC wrong (2+2 random)"]
-    intro = "\n".join([
-        f"# Ambiguity assessor ({args.assessor})", "", provenance("benchmarks.ambiguity"), "",
-        f"Held-out views: {args.views} per part, ViewSampler seed 1000 + {args.seed} + i (training uses seed "
-        f"{cfg.seed}), camera 0.3-0.5 m on the upper hemisphere, stable resting poses, D435 depth noise. "
-        f"Entropy label: estimator H >= {cfg.label_threshold}. Estimator wrong: top-1 > 5 mm or > 5 deg "
-        "(plain pose error); (ref: AUROC of H for wrong) is the estimator's own normalised entropy used as that "
-        "predictor, on the same views. AUROC feature hidden: ViewSampler's twin rule (n/a without a twin). ECE: 10 "
-        "equal-width bins against the entropy label. Latency: median wall-clock of one assess() call on 12 "
-        "crops, and that / 12 (2-core machine shared with other jobs: noisy). Train s: rendering + estimator "
-        f"labelling + fitting for {cfg.n_views} random views + the {cfg.canonical_K} canonical views (canonical "
-        "views reused from their cache when present, see the column), measured in this run unless --reuse; "
-        "'load avg' is the 1-minute load average of this 2-core machine during training (other engineers' jobs: "
-        "above 2 the wall-clock times are inflated). Reliability diagram: ambiguity_reliability.png. NaN = a class "
-        "is empty (no positives), so the AUROC is undefined.",
-    ])
-    write_table("ambiguity", header, rows, intro, out)
-    draw_reliability(panels, out / "ambiguity_reliability.png")
+        # the table after every part, so an interrupted run still leaves its finished rows
+        header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
+                  "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
+                  "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
+                  "load avg (train)", "train crops"]
+        if rows and len(rows[0]) > len(header):
+            header += ["AUROC ent (2+2 canonical)", "AUROC wrong (2+2 canonical)", "AUROC ent (2+2 random)",
+                       "AUROC wrong (2+2 random)"]
+        intro = "\n".join([
+            f"# Ambiguity assessor ({args.assessor})", "", provenance("benchmarks.ambiguity"), "",
+            f"Held-out views: {args.views} per part, ViewSampler seed 1000 + {args.seed} + i (training uses seed "
+            f"{cfg.seed}), camera 0.3-0.5 m on the upper hemisphere, stable resting poses, D435 depth noise. "
+            f"Entropy label: estimator H >= {cfg.label_threshold}. Estimator wrong: top-1 > 5 mm or > 5 deg "
+            "(plain pose error); (ref: AUROC of H for wrong) is the estimator's own normalised entropy used as that "
+            "predictor, on the same views. AUROC feature hidden: ViewSampler's twin rule (n/a without a twin). ECE: 10 "
+            "equal-width bins against the entropy label. Latency: median wall-clock of one assess() call on 12 "
+            "crops, and that / 12 (2-core machine shared with other jobs: noisy). Train s: rendering + estimator "
+            f"labelling + fitting for {cfg.n_views} random views + the {cfg.canonical_K} canonical views (canonical "
+            "views reused from their cache when present, see the column), measured in this run unless --reuse; "
+            "'load avg' is the 1-minute load average of this 2-core machine during training (other engineers' jobs: "
+            "above 2 the wall-clock times are inflated). Reliability diagram: ambiguity_reliability.png. NaN = a class "
+            "is empty (no positives), so the AUROC is undefined.",
+            "",
+            f"Embedded model (per part, self-supervised): n_views={cfg.n_views}, label_threshold="
+            f"{cfg.label_threshold}, label_softness={cfg.label_softness}, error_label={cfg.error_label} "
+            f"(error_tol={cfg.error_tol}), feature_sets={list(cfg.feature_sets)}, l2_grid={list(cfg.l2_grid)}, "
+            f"calib_folds={cfg.calib_folds}; see policies/assessors/embedded.py.",
+        ])
+        write_table("ambiguity", header, rows, intro, out)
+        draw_reliability(panels, out / "ambiguity_reliability.png")
     print(f"wrote {out / 'ambiguity.md'}")
 
 
