@@ -36,8 +36,10 @@ import numpy as np
 from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose"]
-ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random"]
-ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars"]
+ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
+                      "activepose_stopH"]
+ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
+                 "activepose_stopH"]
 LABELS = {
     "fixed_view": "Fixed-View", "random_nbv": "Random-NBV", "entropy_nbv": "Entropy-NBV",
     "assessor_nbv": "Assessor-NBV (lambda=0)", "activepose": "ActivePose (ours)",
@@ -46,6 +48,7 @@ LABELS = {
     "activepose_ex_random": "ActivePose, embedded on 2+2 random exemplars",
     "activepose_text_only": "ActivePose, VLM text-only prompt",
     "activepose_random_exemplars": "ActivePose, VLM random exemplars",
+    "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15",
 }
 DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen"
 UNSEEN_PATH = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad" / "l_bracket_mm.stl"
@@ -157,7 +160,8 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
             if ak not in ctx["assessors"]:
                 ctx["assessors"][ak] = build_assessor(ctx["part"], ctx["est"].estimator, assessor_kind, method)
             assessor = ctx["assessors"][ak]
-        base = "activepose" if method.startswith("activepose_") and "lam" not in method else method
+        base = method if method in ("activepose_stopH",) or "lam" in method or not method.startswith(
+            "activepose_") else "activepose"
         ctx["agents"][method] = make_agent(base, ctx["part"], assessor=assessor, estimator=ctx["est"])
     return ctx["agents"][method]
 

@@ -45,6 +45,15 @@ def test_stops_at_once_on_an_unambiguous_view(setup):
     assert abs(err_mm - trace.info["pose_error"]["trans_mm"]) < 1e-6
 
 
+def test_entropy_gated_stop_needs_both_signals(setup):
+    part, est, assessor, env = setup
+    # p_amb < tau = 1 always, but H < 0 never: the entropy-gated variant keeps looking.
+    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig(tau=1.0, stop_entropy=0.0, L=1))
+    trace = agent.run(env, seed=3)
+    assert [v.decision for v in trace.views] == ["move", "stop:budget"] and trace.moves == 1
+    assert make_agent("activepose_stopH", part, assessor, est).config.stop_entropy == 0.15
+
+
 def test_takes_at_most_L_moves_and_picks_argmin_of_S(setup):
     part, est, assessor, env = setup
     cfg = ActivePoseConfig(tau=0.0, L=2)  # never unambiguous: the budget ends the episode

@@ -67,6 +67,10 @@ class ActivePoseConfig:
     is at least ``min_hypothesis_weight`` of the best one and averages ``H_j`` and
     ``p_amb_j`` with the renormalised weights (the expected entropy under the posterior;
     ``k`` times the imagination cost).
+
+    ``stop_entropy``: ``None`` (the paper) stops when ``p_amb < tau``; a value ``h`` stops
+    only when also the estimate's own entropy ``H < h`` (the two signals must agree that the
+    view is unambiguous; 0.15 is the threshold the embedded assessor is trained on).
     """
 
     K: int = 48
@@ -80,6 +84,7 @@ class ActivePoseConfig:
     seed: int = 0
     imagine_hypotheses: int = 1
     min_hypothesis_weight: float = 0.1
+    stop_entropy: float | None = None
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
 
@@ -281,7 +286,8 @@ class NBVAgent:
         budget_left = min(int(np.asarray(obs.get("nbv_remaining", self.config.L))), self.max_moves - self.trace.moves)
         if T_obj is None and self._last_valid is None:
             rec.decision = "stop:no_estimate"
-        elif T_obj is not None and p < self.config.tau:
+        elif T_obj is not None and p < self.config.tau and (self.config.stop_entropy is None
+                                                             or H < self.config.stop_entropy):
             rec.decision = "stop:unambiguous"
         elif budget_left <= 0:
             rec.decision = "stop:budget"

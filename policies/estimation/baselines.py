@@ -92,7 +92,10 @@ AGENTS: dict[str, type[NBVAgent]] = {
 
 def make_agent(method: str, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(),
                **kwargs: Any) -> NBVAgent:
-    """An agent by method name; ``"activepose_lam0.3"`` etc. give ActivePose with another lambda."""
+    """An agent by method name; ``"activepose_lam0.3"`` etc. give ActivePose with another lambda,
+    ``"activepose_stopH"`` ActivePose that stops only when also the estimate's entropy H < 0.15."""
+    if method == "activepose_stopH":
+        return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config, stop_entropy=0.15), **kwargs)
     if method.startswith("activepose_lam"):
         lam = float(method[len("activepose_lam"):])
         return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config, lam=lam), **kwargs)
