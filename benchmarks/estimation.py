@@ -50,8 +50,8 @@ LABELS = {
     "activepose_random_exemplars": "ActivePose, VLM random exemplars",
     "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15",
 }
-DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen"
-UNSEEN_PATH = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad" / "l_bracket_mm.stl"
+DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
+UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
 
 
 class MemoEstimator:
@@ -89,15 +89,19 @@ class MemoEstimator:
 
 
 def resolve_objects(spec: str) -> list[str]:
-    """Object names/paths; ``unseen`` = a CAD file that is not in the library (written here)."""
+    """Object names/paths; ``unseen`` / ``unseen_hex`` = CAD files that are not in the library,
+    written here: the L-bracket of the estimator benchmark (no symmetry) and the ambiguity
+    benchmark's near-symmetric hexagonal bar."""
     out = []
     for o in [s.strip() for s in spec.split(",") if s.strip()]:
-        if o == "unseen":
+        if o in ("unseen", "unseen_hex"):
+            from .ambiguity import write_hex_bar
             from .estimator import write_bracket
 
-            if not UNSEEN_PATH.is_file():
-                write_bracket(UNSEEN_PATH)
-            o = str(UNSEEN_PATH)
+            path = UNSEEN_DIR / ("l_bracket_mm.stl" if o == "unseen" else "hex_bar_mm.stl")
+            if not path.is_file():
+                (write_bracket if o == "unseen" else write_hex_bar)(path)
+            o = str(path)
         out.append(o)
     return out
 
