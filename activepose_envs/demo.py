@@ -10,6 +10,10 @@ ends with the final pose error. Everything is saved for inspection: a rerun reco
 (wrist RGB-D, hypotheses coloured by weight, candidate frustums with their imagined views,
 the chosen NBV) and PNGs of every real view.
 
+Then one tracking episode (``ActivePose/TrackLinear-v0``) runs with the shipped
+diffusion-policy checkpoint (``checkpoints/diffusion_tracker``, made by ``lerobot-train``)
+and its outcome is printed (``--skip-tracking`` leaves it out).
+
 On a fresh machine the first run trains and caches the part's embedded assessor (about a
 minute or two on 2 cores); later runs start at once.
 """
@@ -115,9 +119,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--placement", default="high_entropy", help="placement strategy (random, high_entropy)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs/demo"))
+    ap.add_argument("--scenario", default="linear", help="tracking scenario (linear, circular, occlusion, random)")
+    ap.add_argument("--skip-tracking", action="store_true", help="run only the estimation episode")
     args = ap.parse_args(argv)
     print("== active pose estimation (ActivePose, embedded assessor) ==")
     run_estimation_demo(args.object, args.seed, args.out, args.placement)
+    if not args.skip_tracking:
+        from policies.tracking.demo import run_tracking_demo
+
+        print(f"\n== active pose tracking ({args.scenario}, shipped diffusion-policy checkpoint) ==")
+        run_tracking_demo(scenario=args.scenario, object=args.object, seed=args.seed)
     return 0
 
 
