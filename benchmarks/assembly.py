@@ -3,6 +3,9 @@
     python -m benchmarks.assembly [--methods fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose]
         [--trials 20] [--seed 0] [--workers 1] [--out DIR] [--checkpoint PATH] [--activepose-camera diffusion|pose_servo]
 
+``--methods oracle+pose_servo`` adds a privileged reference row (the true pose handed over):
+what the grasp, carry and insertion achieve without estimation errors.
+
 Each trial is one ``ActivePose/PegInHole-v0`` episode (:mod:`policies.assembly.methods`): the
 method's estimation agent resolves the peg's pose on the table with the wrist camera, the
 manipulation arm grasps it from that estimate, carries it over the socket and the pose-based
@@ -26,7 +29,8 @@ from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_
 
 DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
-          "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)"}
+          "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)",
+          "oracle+pose_servo": "Reference: true pose handed over + Pose-Servo (privileged)"}
 CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out of view", "timeout")
 
 _CACHE: dict = {}
@@ -121,12 +125,25 @@ def main(argv: list[str] | None = None) -> None:
     jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}", "method": m, "seed": s,
              "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera}
             for m in methods for s in range(args.seed, args.seed + args.trials)]
-    results = run_trials(jobs, run_one, args.out / "assembly_trials.jsonl", args.workers, "assembly")
+    from .common import load_done
+
+    jsonl = args.out / "assembly_trials.jsonl"
+    n_new = sum(j["key"] not in load_done(jsonl) for j in jobs)
+    runs_log = args.out / "assembly_runs.md"
+    if n_new:  # the provenance of every run that added trials (earlier ones are read back)
+        with open(runs_log, "a") as f:
+            f.write(f"\n{n_new} trial(s) added by:\n" + provenance("benchmarks.assembly") + "\n")
+    results = run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     header, rows, failures = summarise(results, methods)
+    runs = runs_log.read_text().strip() if runs_log.is_file() else provenance("benchmarks.assembly")
     intro = "\n".join([
         "# Peg-in-hole assembly (paper Table V, simulation)",
         "",
-        provenance("benchmarks.assembly"),
+        "Runs that produced these trials (a run reads the finished trials of earlier ones back from "
+        "`assembly_trials.jsonl`):",
+        "",
+        runs,
+        "",
         f"- trials: {args.trials} per method, seeds {args.seed}..{args.seed + args.trials - 1} (paired across methods)",
         "- env: `ActivePose/PegInHole-v0` (D-peg lying on the table, socket with 1 mm clearance per side at a random "
         "pose, part of the region outside the world camera's view); SR = seated within 2 mm of the floor, aligned, "

@@ -15,7 +15,11 @@ approaches, closes its fingers on the peg with real finger contacts, and once th
 it switches on the hand-object weld at the relative pose the fingers produced (the
 Franka hand's 70 N grip does not slip at insertion forces; soft-contact friction grips
 in MuJoCo creep, which would add an artefact the real task does not have), then lifts.
-The trackers are handed over from the estimate (:mod:`activepose_envs.assembly_tracker`):
+The wrist camera first parks out of the way; after the lift it moves (along a
+collision-free joint path) to the view that best sees the peg past the hand and the
+socket at the hover pose, and the arm carries the peg upright to that hover pose over the
+socket's *nominal* pose (open loop, planned from the estimate; the insertion closes the
+loop). The trackers are handed over from the estimate (:mod:`activepose_envs.assembly_tracker`):
 a flipped estimate gives a flipped grasp *and* a tracker locked on the flipped pose.
 
 **2. Insert**: each 0.1 s step the action is ``{"camera": (9,), "tcp": (9,)}``: the sensing
@@ -32,7 +36,8 @@ The episode ends when the peg is seated (success: tip within ``SeatTolerance.dep
 the hole floor, aligned, peak contact force below ``SeatTolerance.max_force``), on excessive
 force, on pose-loss (more than ``max_invalid`` consecutive invalid peg frames), when the
 socket has not been tracked after ``socket_wait_steps``, when the peg is pressed against the
-socket without progress for ``jam_steps``, or after ``max_insert_steps``. ``info["failure_cause"]`` names the cause of a failure:
+socket without progress for ``jam_steps``, or after ``max_insert_steps``.
+``info["failure_cause"]`` names the cause of a failure:
 ``"wrong grasp pose"`` (the peg sits in the hand more than ``grasp_tol`` off the planned
 grasp, or the grasp missed or was unreachable), ``"pose-loss"``, ``"insertion jam"`` (stuck
 in contact short of the floor, or excessive force), ``"socket out of view"`` (the socket

@@ -49,7 +49,22 @@ METHODS: dict[str, AssemblyMethod] = {m.name: m for m in (
     AssemblyMethod("fixed_view+pose_servo", "fixed_view", "pose_servo"),
     AssemblyMethod("random_nbv+pose_servo", "random_nbv", "pose_servo"),
     AssemblyMethod("activepose", "activepose", "diffusion"),
+    # Reference, not a method: the true pose handed over (privileged), i.e. what grasp, carry
+    # and insertion achieve on their own.
+    AssemblyMethod("oracle+pose_servo", "oracle", "pose_servo"),
 )}
+
+
+class OracleEstimate:
+    """Privileged reference: sends the *true* peg pose with ``stop=1`` (evaluation only; it
+    reads ``info["privileged"]``), so a trial fails only in the grasp, carry or insertion."""
+
+    name = "oracle"
+
+    def run(self, env, seed: int | None = None, options: dict | None = None) -> dict:
+        obs, info = env.reset(seed=seed, options=options)
+        env.step(action_from_poses(obs["camera_pose"], info["privileged"]["T_base_obj"], True))
+        return {"moves": 0}
 
 
 class EstimateOnce:
@@ -77,6 +92,8 @@ class EstimateOnce:
 
 def make_estimation_agent(kind: str, part, workcell_config=None):
     """The phase-1 agent of a method (see the module docstring)."""
+    if kind == "oracle":
+        return OracleEstimate()
     try:
         from policies.estimation import make_agent
     except ImportError:
@@ -146,4 +163,4 @@ def run_episode(env, agent, camera_policy, seed: int,
     return record
 
 
-__all__ = ["AssemblyMethod", "METHODS", "EstimateOnce", "make_estimation_agent", "make_camera_policy", "run_episode"]
+__all__ = ["AssemblyMethod", "METHODS", "EstimateOnce", "OracleEstimate", "make_estimation_agent", "make_camera_policy", "run_episode"]
