@@ -93,13 +93,13 @@ def _env(scenario: str = "linear", n_steps: int | None = None):
 def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(tmp_path):
     """scripts/train_tracker.sh (lerobot-train) for a few steps on a dataset recorded here."""
     from policies.teleop.dataset import DemoRecorder
-    from policies.tracking import ScriptedExpert
+    from policies.tracking import PoseServoPolicy
 
     root = tmp_path / "demos"
     rec = DemoRecorder(root, repo_id="local/tiny", image_size=None)  # state-only
-    env = _env(n_steps=24)
-    for seed in (0, 1):
-        rec.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task="track", keep_failed=True)
+    env = _env(n_steps=20)
+    # Any teleoperator will do for a smoke run; Pose-Servo is the cheapest.
+    rec.record_episode(env, PoseServoPolicy(), seed=0, task="track", keep_failed=True)
     rec.finalize()
     out = tmp_path / "train"
     envvars = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LOG_FREQ": "1"}

@@ -8,7 +8,9 @@
 ``activepose`` env type (and, through :mod:`activepose_envs`, the gymnasium ids). The env's
 ``agent_pos`` maps to ``observation.state`` and ``environment_state`` to
 ``observation.environment_state``, the dataset features of the recorded demonstrations;
-``info["is_success"]`` is LeRobot's success signal. Note: ``lerobot-eval`` executes a stock
+``info["is_success"]`` is LeRobot's success signal. The env postprocessor projects each
+action's R6D part onto a rotation (Gram-Schmidt), since the env rejects non-orthonormal
+targets and a network's raw R6D output is not exactly orthonormal. Note: ``lerobot-eval`` executes a stock
 diffusion checkpoint the LeRobot way (the first ``n_action_steps`` of each horizon); the
 paper's last-``k_h`` execution is :class:`policies.tracking.diffusion.DiffusionTracker`
 (used by ``benchmarks.tracking`` and the demo).
@@ -18,12 +20,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.processor.pipeline import ActionProcessorStep, ProcessorStepRegistry
 
 import activepose_envs  # noqa: F401  (registers the ActivePose/* gymnasium ids)
 
 TASKS = ("TrackLinear-v0", "TrackCircular-v0", "TrackOcclusion-v0", "TrackRandom-v0")
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="activepose_r6d_to_rotation")
+class R6DToRotationStep(ActionProcessorStep):
+    """Replace the R6D part of ``[x, y, z, r6d]`` actions by the nearest valid one (Gram-Schmidt)."""
+
+    def action(self, action: torch.Tensor) -> torch.Tensor:
+        if action.shape[-1] != 9:
+            raise ValueError(f"ActivePose tracking actions are [x, y, z, r6d] (9,), got shape {tuple(action.shape)}")
+        c0 = torch.nn.functional.normalize(action[..., 3:6], dim=-1)
+        c1 = action[..., 6:9] - (c0 * action[..., 6:9]).sum(-1, keepdim=True) * c0
+        c1 = torch.nn.functional.normalize(c1, dim=-1)
+        return torch.cat([action[..., :3], c0, c1], dim=-1)
+
+    def transform_features(self, features):
+        return features
 
 
 @EnvConfig.register_subclass("activepose")
@@ -63,10 +85,13 @@ class ActivePoseTrackingEnv(EnvConfig):
     def gym_id(self) -> str:
         return f"ActivePose/{self.task}"
 
+    def get_env_processors(self):
+        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[R6DToRotationStep()])
+
     @property
     def gym_kwargs(self) -> dict:
         return {"object": self.object, "tracker": self.tracker, "obs_type": "state",
                 "max_episode_steps": self.episode_length}
 
 
-__all__ = ["ActivePoseTrackingEnv", "TASKS"]
+__all__ = ["ActivePoseTrackingEnv", "R6DToRotationStep", "TASKS"]
