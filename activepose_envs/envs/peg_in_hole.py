@@ -25,7 +25,8 @@ a flipped estimate gives a flipped grasp *and* a tracker locked on the flipped p
 **2. Insert**: each 0.1 s step the action is ``{"camera": (9,), "tcp": (9,)}``: the sensing
 flange target (as in the tracking envs) and the manipulation TCP target, both in the
 sensing-arm base frame as ``[x, y, z, r6d]``, executed by velocity-limited differential IK
-over 50 physics steps. Observations: ``agent_pos`` (9, sensing flange), ``environment_state``
+over 50 physics steps (a camera motion that would end in contact is not executed: the
+sensing arm holds, ``info["ik"]["camera"]`` says so). Observations: ``agent_pos`` (9, sensing flange), ``environment_state``
 (10, tracked peg pose + validity, the tracking envs' convention), ``socket_state`` (10,
 tracked socket pose + validity; before the first valid frame, the socket's nominal pose
 from the cell layout, ``socket_prior_sigma`` off), ``tcp_pose`` (9), ``force`` (1, the
@@ -582,7 +583,8 @@ class PegInHoleEnv(EstimationEnv):
                 q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
                 view = self._tracking_view(T_world_est)
                 configs = self._transfer_configs(T_world_est)
-                if all(self._arm_path_free("manip", a, b) for a, b in zip(configs[:-1], configs[1:])):
+                if len(configs) >= 2 and all(self._arm_path_free("manip", a, b)
+                                             for a, b in zip(configs[:-1], configs[1:])):
                     self._record["carry"] = self._carry(T_world_est)
                 else:
                     traj = JointTrajectory.plan(np.vstack([self.data.qpos[self.ids.sensing_qpos], q_keep]))
@@ -663,6 +665,9 @@ class PegInHoleEnv(EstimationEnv):
         cfg, ids = self.task, self.ids
         rs = self.flange_ik.step_towards(T_be_target, self.data.qpos, self.dt, cfg.sensing_max_velocity,
                                          cfg.ik_iterations)
+        if rs.contacts:  # safety: the sensing arm does not drive into the other arm, the peg or the cell
+            rs.q = self.data.qpos[ids.sensing_qpos].copy()
+            rs.reason = "held (the motion would collide)"
         T_mb_b = invert(self.T_world_mbase) @ self.T_world_base
         rm = self.manip_ik.step_towards(T_mb_b @ T_bt_target, self.data.qpos, self.dt, cfg.manip_max_velocity,
                                         cfg.ik_iterations)
