@@ -127,13 +127,18 @@ def main(argv: list[str] | None = None) -> None:
             for m in methods for s in range(args.seed, args.seed + args.trials)]
     from .common import load_done
 
+    args.out.mkdir(parents=True, exist_ok=True)
     jsonl = args.out / "assembly_trials.jsonl"
     n_new = sum(j["key"] not in load_done(jsonl) for j in jobs)
     runs_log = args.out / "assembly_runs.md"
     if n_new:  # the provenance of every run that added trials (earlier ones are read back)
         with open(runs_log, "a") as f:
             f.write(f"\n{n_new} trial(s) added by:\n" + provenance("benchmarks.assembly") + "\n")
-    results = run_trials(jobs, run_one, jsonl, args.workers, "assembly")
+    run_trials(jobs, run_one, jsonl, args.workers, "assembly")
+    # The table: every finished trial of these methods and seeds, all camera variants of a
+    # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
+    results = [r for r in load_done(jsonl).values()
+               if r["method"] in methods and args.seed <= r["seed"] < args.seed + args.trials]
     header, rows, failures = summarise(results, methods)
     runs = runs_log.read_text().strip() if runs_log.is_file() else provenance("benchmarks.assembly")
     intro = "\n".join([
