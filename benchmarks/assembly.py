@@ -69,6 +69,12 @@ def run_one(job: dict) -> dict:
     rec = run_episode(env, agent, camera_policy, seed=job["seed"])
     rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera,
                agent=type(agent).__name__, wall_s=time.perf_counter() - t0)
+    ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
+    if ckpt is not None:  # which diffusion checkpoint (path + content hash)
+        import hashlib
+
+        digest = hashlib.sha256((pathlib.Path(ckpt) / "model.safetensors").read_bytes()).hexdigest()[:12]
+        rec["checkpoint"] = f"{ckpt} (model.safetensors sha256 {digest})"
     return rec
 
 
