@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
+    ap.add_argument("--latency-only", action="store_true",
+                    help="only time assess() (wall and CPU) of the cached embedded models -> ambiguity_latency.md")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
 
@@ -143,6 +145,8 @@ def main(argv: list[str] | None = None) -> None:
               "endpoint is set here, so the VLM benchmark is SKIPPED (nothing written).")
         return
 
+    if args.latency_only:
+        args.reuse = True
     objects = list(args.objects or LIBRARY)
     if args.objects is None:
         from .estimator import write_bracket
@@ -153,6 +157,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.train_views is not None:
         cfg = dataclasses.replace(cfg, n_views=args.train_views)
     out = pathlib.Path(args.out or RESULTS_DIR)
+    if args.latency_only:
+        return _latency_table(objects, cfg, args, out)
     rows, panels = [], []
     for i, obj in enumerate(objects):
         part = resolve_object(obj)
@@ -234,6 +240,40 @@ def main(argv: list[str] | None = None) -> None:
         write_table("ambiguity", header, rows, intro, out)
         draw_reliability(panels, out / "ambiguity_reliability.png")
     print(f"wrote {out / 'ambiguity.md'}")
+
+
+def _latency_table(objects: list[str], cfg, args: argparse.Namespace, out: pathlib.Path) -> None:
+    """Wall-clock and process CPU time of one assess() call on 12 crops, per part (cached models)."""
+    from activepose_envs.objects import resolve_object
+    from activepose_envs.perception import RenderCompareEstimator
+    from policies.assessors.embedded import EmbeddedAssessor, render_labelled_views
+
+    rows = []
+    for i, obj in enumerate(objects):
+        part = resolve_object(obj)
+        est = RenderCompareEstimator(part)
+        model = EmbeddedAssessor.for_part(part, est, cfg, use_cache=True)
+        crops, _, _ = render_labelled_views(part, est, 16, 2000 + args.seed + i, cfg)
+        batch = crops[np.arange(12) % len(crops)]
+        wall, cpu = [], []
+        for r in range(60):
+            c0, w0 = time.process_time(), time.perf_counter()
+            model.assess(batch)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+        w, c = 1e3 * np.median(wall[5:]), 1e3 * np.median(cpu[5:])
+        rows.append([part.name, bool(model.from_cache), w, w / 12, c, c / 12, round(os.getloadavg()[0], 1)])
+        print(rows[-1], flush=True)
+    header = ["part", "model from cache", "wall ms/call (M=12) median", "wall ms/crop", "CPU ms/call (both threads)",
+              "CPU ms/crop", "load avg"]
+    intro = "\n".join([
+        "# Embedded assessor latency", "", provenance("benchmarks.ambiguity"), "",
+        "One assess() call on a batch of 12 crops (the NBV's M = 12 candidates), 60 calls after the model is "
+        "loaded, first 5 dropped, medians. Wall = perf_counter; CPU = process_time (both feature threads "
+        "summed), which is far less inflated than the wall clock when other jobs share the 2 cores (see the "
+        "load average).",
+    ])
+    write_table("ambiguity_latency", header, rows, intro, out)
 
 
 if __name__ == "__main__":
