@@ -280,21 +280,27 @@ def _lbp_pass_py(g, ring, offs, t, lut):  # pragma: no cover - compiled by numba
     for q in range(nr):
         for k in range(8):
             P = max(P, abs(offs[q, k, 0]), abs(offs[q, k, 1]))
+    W = n + 2 * P
+    flat = np.empty((nr, 8), np.int64)  # neighbour offsets into the flattened padded image
+    for q in range(nr):
+        for k in range(8):
+            flat[q, k] = offs[q, k, 0] * W + offs[q, k, 1]
     hist = np.zeros((M, nr, R1, 10), np.float64)
-    pad = np.empty((n + 2 * P, n + 2 * P), np.float32)
+    pad = np.empty(W * W, np.float32)
     for m in range(M):
-        for i in range(n + 2 * P):
+        for i in range(W):
             si = min(max(i - P, 0), n - 1)
-            for j in range(n + 2 * P):
-                pad[i, j] = g[m, si, min(max(j - P, 0), n - 1)]
+            for j in range(W):
+                pad[i * W + j] = g[m, si, min(max(j - P, 0), n - 1)]
         for i in range(n):
             for j in range(n):
                 c = g[m, i, j] + t
                 r = ring[i, j]
+                base = (i + P) * W + j + P
                 for q in range(nr):
                     pat = 0
                     for k in range(8):
-                        if pad[i + P + offs[q, k, 0], j + P + offs[q, k, 1]] >= c:
+                        if pad[base + flat[q, k]] >= c:
                             pat |= 1 << k
                     hist[m, q, r, lut[pat]] += 1.0
     return hist
