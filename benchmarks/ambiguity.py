@@ -1,6 +1,7 @@
 """Ambiguity-assessor benchmark: how well p_amb predicts the estimator's ambiguity.
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
+                                   [--train-views N] [--no-ablations] [--reuse] [--latency-only]
 
 Per part (default: the four library parts and two unseen CAD parts written as STLs in
 millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
