@@ -425,6 +425,7 @@ def main(argv: list[str] | None = None) -> None:
         j["methods"] = missing
         j["key"] = f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
     jobs = [j for j in jobs if j["methods"]]
+    args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "estimation_runs.json"
     runs = json.loads(runs_path.read_text()) if runs_path.is_file() else []
     if jobs:
