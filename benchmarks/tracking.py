@@ -74,24 +74,13 @@ def run_one(job: dict) -> dict:
         _ENVS[key] = gym.make(SCENARIO_IDS[job["scenario"]], object=job["object"], **kwargs)
     env = _ENVS[key]
     policy = make_policy(job["method"], env, job)
-    obs, info = env.reset(seed=job["seed"])
-    policy.reset(obs, info)
+    from policies.tracking.base import run_episode
+
     calls0 = getattr(policy, "n_calls", None)
-    t0 = time.perf_counter()
-    steps = 0
-    act_s = 0.0
-    while True:
-        ta = time.perf_counter()
-        action = policy.act(obs)
-        act_s += time.perf_counter() - ta
-        obs, _, term, trunc, info = env.step(action)
-        steps += 1
-        if term or trunc:
-            break
-    wall = time.perf_counter() - t0
-    cause = "" if info["is_success"] else ("left_fov" if not info["in_fov"] else "invalid>10")
-    out = {**job, "success": bool(info["is_success"]), "steps": steps, "cause": cause,
-           "env_steps_per_s": steps / max(wall - act_s, 1e-9), "policy_ms": act_s / steps * 1e3}
+    res = run_episode(env, policy, job["seed"])
+    steps, act_s = res.steps, res.policy_s
+    out = {**job, "success": res.success, "steps": steps, "cause": res.cause,
+           "env_steps_per_s": steps / max(res.wall_s - act_s, 1e-9), "policy_ms": act_s / steps * 1e3}
     if calls0 is not None:  # a model called once per k_h steps: latency per model call
         calls = max(policy.n_calls - calls0, 1)
         out["policy_calls"] = calls

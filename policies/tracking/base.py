@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -28,3 +30,34 @@ def split_observation(obs: dict[str, Any]) -> tuple[NDArray, NDArray, bool]:
     T_be = vec9_to_pose(obs["agent_pos"])
     es = np.asarray(obs["environment_state"], dtype=float)
     return T_be, vec9_to_pose(es[:9]), bool(es[9] > 0.5)
+
+
+@dataclass
+class EpisodeResult:
+    """One tracking episode: success, length, pose-loss cause and where the time went."""
+
+    success: bool
+    steps: int
+    cause: str  # "" (success), "left_fov" or "invalid>10"
+    policy_s: float  # wall-clock seconds inside policy.act
+    wall_s: float  # wall-clock seconds of the whole loop
+    info: dict[str, Any]
+
+
+def run_episode(env, policy: TrackingPolicy, seed: int | None = None) -> EpisodeResult:
+    """Reset ``env``, run ``policy`` until the episode ends, and report it."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(obs, info)
+    t0 = time.perf_counter()
+    steps, policy_s = 0, 0.0
+    while True:
+        ta = time.perf_counter()
+        action = policy.act(obs)
+        policy_s += time.perf_counter() - ta
+        obs, _, term, trunc, info = env.step(action)
+        steps += 1
+        if term or trunc:
+            break
+    success = bool(info["is_success"])
+    cause = "" if success else ("left_fov" if not info["in_fov"] else "invalid>10")
+    return EpisodeResult(success, steps, cause, policy_s, time.perf_counter() - t0, info)

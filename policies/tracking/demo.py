@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 from typing import Any
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS
@@ -21,6 +20,7 @@ def run_tracking_demo(scenario: str = "linear", object: str = "flange", seed: in
 
     import activepose_envs  # noqa: F401
 
+    from .base import run_episode
     from .diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
 
     if scenario not in SCENARIO_ENV_IDS:
@@ -28,28 +28,18 @@ def run_tracking_demo(scenario: str = "linear", object: str = "flange", seed: in
     ckpt = checkpoint or DEFAULT_CHECKPOINT
     tracker = DiffusionTracker(ckpt, seed=seed)
     env = gym.make(SCENARIO_ENV_IDS[scenario], object=object)
+    calls0 = tracker.n_calls
     try:
-        obs, info = env.reset(seed=seed)
-        tracker.reset(obs, info)
-        steps, policy_s = 0, 0.0
-        while True:
-            t0 = time.perf_counter()
-            action = tracker.act(obs)
-            policy_s += time.perf_counter() - t0
-            obs, _, term, trunc, info = env.step(action)
-            steps += 1
-            if term or trunc:
-                break
+        res = run_episode(env, tracker, seed)
     finally:
         env.close()
-    success = bool(info["is_success"])
-    out = {"scenario": scenario, "object": object, "seed": seed, "success": success, "steps": steps,
-           "cause": "" if success else ("left_fov" if not info["in_fov"] else "invalid>10"),
-           "policy_calls": tracker.n_calls, "ms_per_call": 1e3 * policy_s / max(tracker.n_calls, 1),
+    out = {"scenario": scenario, "object": object, "seed": seed, "success": res.success, "steps": res.steps,
+           "cause": res.cause, "policy_calls": tracker.n_calls - calls0,
+           "ms_per_call": 1e3 * res.policy_s / max(tracker.n_calls - calls0, 1),
            "checkpoint": str(ckpt)}
     if verbose:
         print(f"tracking ({scenario}, {object}, seed {seed}) with the diffusion tracker: "
-              f"{'SUCCESS' if success else 'pose-loss (' + out['cause'] + ')'} after {steps} steps, "
+              f"{'SUCCESS' if res.success else 'pose-loss (' + out['cause'] + ')'} after {res.steps} steps, "
               f"{out['policy_calls']} policy calls, {out['ms_per_call']:.0f} ms per call", flush=True)
     return out
 
