@@ -36,6 +36,7 @@ import numpy as np
 from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose"]
+TABLE_I_EXTRA = ["activepose_stopH"]  # our variant, shown in Table I too
 ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
                       "activepose_stopH"]
 ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
@@ -316,7 +317,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
     objs = [object_label(o) for o in objects]
     n_trials = {(p, o): len({r["seed"] for r in records if r["placement"] == p and r["object"] == o})
                 for p in placements for o in objs}
-    main_methods = [m for m in methods if m in BASE_METHODS]
+    main_methods = [m for m in methods if m in BASE_METHODS + TABLE_I_EXTRA]
     abl_methods = [m for m in methods if m not in BASE_METHODS]
     if abl_methods:  # with the lambda = 0 / 0.6 / 1 references
         abl_methods = [m for m in ("assessor_nbv", "activepose", "entropy_nbv") if m in methods] + abl_methods
@@ -335,8 +336,13 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
             rows.append([LABELS[m], p] + cells + [len(allr), _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}"])
     abl_rows = []
     for p in placements:
-        for m in abl_methods:
-            allr = [r for o in objs for r in by[(m, p, o)].values()]
+        ran = [m for m in abl_methods if any(by[(m, p, o)] for o in objs)]
+        # Paired: only the (object, seed) trials every row of this placement has.
+        common = {(o, sd) for o in objs for sd in by[(ran[0], p, o)]} if ran else set()
+        for m in ran[1:]:
+            common &= {(o, sd) for o in objs for sd in by[(m, p, o)]}
+        for m in ran:
+            allr = [by[(m, p, o)][sd] for o, sd in sorted(common)]
             if not allr:
                 continue
             abl_rows.append([LABELS.get(m, m), p, len(allr), _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}",
@@ -357,7 +363,8 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
     md = out / "estimation.md"
     text = md.read_text()
     if abl_rows:
-        text += "\n## Table III: ablations (all objects pooled)\n\n"
+        text += ("\n## Table III: ablations (all objects pooled; per placement only the (object, seed) trials "
+                 "that every row ran, so the rows are paired)\n\n")
         text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
     if timing:
