@@ -28,6 +28,7 @@ import os
 import pathlib
 import sys
 import warnings
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
@@ -680,13 +681,15 @@ def visible_centroids(R: np.ndarray, points: np.ndarray, n_points: int, cell: fl
 # --------------------------------------------------------------------------- threading
 
 _POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
 
 
 def _pool(n: int) -> ThreadPoolExecutor:
     global _POOL
-    if _POOL is None or _POOL._max_workers < n:  # noqa: SLF001 - sizing check only
-        _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="activepose-kernels")
-    return _POOL
+    with _POOL_LOCK:  # estimates may run in several threads at once
+        if _POOL is None or _POOL._max_workers < n:  # noqa: SLF001 - sizing check only
+            _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="activepose-kernels")
+        return _POOL
 
 
 def run_split(kernel: Callable, n: int, threads: int, *args) -> None:

@@ -58,8 +58,9 @@ class ActivePoseConfig:
     ``K``: canonical views per part (offline, for the assessor's exemplars), ``K_u``/``K_a``:
     unambiguous/ambiguous exemplars, ``tau``: ambiguity threshold on ``p_amb``, ``M``:
     candidate views per NBV step, ``lam``: weight of the entropy in ``S = lam * H + (1 - lam) *
-    p_amb``, ``L``: NBV budget (moves). ``threads``: imagined views estimated in parallel
-    (the estimator's kernels release the GIL). ``seed``: the candidate sampler's seed
+    p_amb``, ``L``: NBV budget (moves). ``threads``: imagined views estimated in
+    parallel (default 1: the estimator's kernels already split over two threads; a benchmark
+    worker hung once with 2 here, all threads waiting on locks, so more than 1 is opt-in). ``seed``: the candidate sampler's seed
     (re-seeded per episode by :meth:`NBVAgent.reset`).
 
     ``imagine_hypotheses``: 1 (the paper) imagines each candidate at the current best
@@ -80,7 +81,7 @@ class ActivePoseConfig:
     M: int = 12
     lam: float = 0.6
     L: int = 3
-    threads: int = 2
+    threads: int = 1
     seed: int = 0
     imagine_hypotheses: int = 1
     min_hypothesis_weight: float = 0.1
