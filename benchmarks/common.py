@@ -126,9 +126,12 @@ def run_trials(jobs: Sequence[dict], worker: Callable[[dict], dict], out_jsonl: 
     print(f"{label}: {len(jobs)} in total, {len(jobs) - len(todo)} already done, {len(todo)} to run "
           f"with {workers} worker(s)", flush=True)
     t0 = time.time()
+    with open(out_jsonl, "a+b") as fb:
+        if fb.tell():  # a line cut off by an interruption: end it, so the next record starts clean
+            fb.seek(-1, os.SEEK_END)
+            if fb.read(1) != b"\n":
+                fb.write(b"\n")
     with open(out_jsonl, "a") as f:
-        if out_jsonl.stat().st_size and not out_jsonl.read_bytes().endswith(b"\n"):
-            f.write("\n")  # a line cut off by an interruption: end it, so the next record starts clean
         def record(res: dict, i: int) -> None:
             f.write(json.dumps(res) + "\n")
             f.flush()

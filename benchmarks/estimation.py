@@ -55,6 +55,12 @@ DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
 UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
 
 
+#: Ablations that are ActivePose with another assessor: method -> embedded exemplars / VLM prompt.
+EMBEDDED_VARIANTS = {"activepose_ex_canonical": "canonical", "activepose_ex_random": "random"}
+VLM_VARIANTS = {"activepose_text_only": "text_only", "activepose_random_exemplars": "random_exemplars"}
+ASSESSOR_VARIANTS = {**EMBEDDED_VARIANTS, **VLM_VARIANTS}
+
+
 class MemoEstimator:
     """A pose estimator that remembers its answers for identical images (one trial's worth)."""
 
@@ -116,7 +122,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
     from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
 
     if kind == "embedded":
-        ex = {"activepose_ex_canonical": "canonical", "activepose_ex_random": "random"}.get(method, "all")
+        ex = EMBEDDED_VARIANTS.get(method, "all")
         return EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(exemplars=ex))
     if kind == "vlm":
         from activepose_envs.perception.canonical import canonical_views
@@ -128,8 +134,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
         order = np.argsort(cv.entropies)
         half = len(order) // 2
         pools = Exemplars(tuple(cv.crops[i] for i in order[:half]), tuple(cv.crops[i] for i in order[half:]))
-        variant = {"activepose_text_only": PromptVariant.TEXT_ONLY,
-                   "activepose_random_exemplars": PromptVariant.RANDOM_EXEMPLARS}.get(method, PromptVariant.EXEMPLARS)
+        variant = PromptVariant(VLM_VARIANTS[method]) if method in VLM_VARIANTS else PromptVariant.EXEMPLARS
         return VLMAssessor(ex, variant=variant, random_pools=pools, seed=seed)
     raise ValueError(f"--assessor must be 'embedded' or 'vlm', got {kind!r}")
 
@@ -159,14 +164,12 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 
     if method not in ctx["agents"]:
         assessor = None
-        if method not in ("fixed_view",):
-            ak = method if method in ("activepose_ex_canonical", "activepose_ex_random", "activepose_text_only",
-                                      "activepose_random_exemplars") else "default"
+        if method != "fixed_view":
+            ak = method if method in ASSESSOR_VARIANTS else "default"
             if ak not in ctx["assessors"]:
                 ctx["assessors"][ak] = build_assessor(ctx["part"], ctx["est"].estimator, assessor_kind, method)
             assessor = ctx["assessors"][ak]
-        base = method if method in ("activepose_stopH",) or "lam" in method or not method.startswith(
-            "activepose_") else "activepose"
+        base = "activepose" if method in ASSESSOR_VARIANTS else method
         ctx["agents"][method] = make_agent(base, ctx["part"], assessor=assessor, estimator=ctx["est"])
     return ctx["agents"][method]
 

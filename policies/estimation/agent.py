@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from activepose_envs.camera import CameraIntrinsics
 from activepose_envs.candidates import CandidateConfig, CandidateGenerator
-from activepose_envs.geometry import invert, matrix_to_quat_wxyz, pose_to_vec9
+from activepose_envs.geometry import invert, matrix_to_quat_wxyz, pose_error, pose_to_vec9
 from activepose_envs.kinematics import CameraIK, IKConfig
 from activepose_envs.objects import Part, resolve_object
 from activepose_envs.perception.crops import object_crop
@@ -266,22 +266,25 @@ class NBVAgent:
 
     def estimate_view(self, obs: dict) -> tuple[PoseHypotheses, NDArray | None, float, float]:
         """(hypotheses, T_base_obj or None, H, p_amb) of a real observation."""
+        return self._estimate(Observation.from_env(obs), np.asarray(obs["camera_pose"], dtype=float), {})
+
+    def _estimate(self, o: Observation, T_base_cam: NDArray, timings_ms: dict[str, float]
+                  ) -> tuple[PoseHypotheses, NDArray | None, float, float]:
         t0 = time.perf_counter()
-        o = Observation.from_env(obs)
         hyp = self.estimator.estimate(o)
         t1 = time.perf_counter()
         if not hyp.valid or o.rgb is None or not o.mask.any():
             return hyp, None, 1.0, 1.0
-        T = np.asarray(obs["camera_pose"], dtype=float) @ hyp.best
         p = float(np.asarray(self.assessor.assess(object_crop(o.rgb, o.mask)[None]))[0])
-        self._timings = {"estimate": (t1 - t0) * 1e3, "assess": (time.perf_counter() - t1) * 1e3}
-        return hyp, T, float(hyp.entropy), p
+        timings_ms.update({"estimate": (t1 - t0) * 1e3, "assess": (time.perf_counter() - t1) * 1e3})
+        return hyp, T_base_cam @ hyp.best, float(hyp.entropy), p
 
     def _evaluate_current(self, obs: dict) -> ViewRecord:
-        self._timings = {}
         T_base_cam = np.asarray(obs["camera_pose"], dtype=float)
-        hyp, T_obj, H, p = self.estimate_view(obs)
-        rec = ViewRecord(T_base_cam, T_obj, H, p, "move", hypotheses=hyp, timings_ms=dict(self._timings))
+        o = Observation.from_env(obs)
+        timings: dict[str, float] = {}
+        hyp, T_obj, H, p = self._estimate(o, T_base_cam, timings)
+        rec = ViewRecord(T_base_cam, T_obj, H, p, "move", hypotheses=hyp, timings_ms=timings)
         if T_obj is not None:
             self._last_valid = T_obj
         budget_left = min(int(np.asarray(obs.get("nbv_remaining", self.config.L))), self.max_moves - self.trace.moves)
@@ -310,7 +313,8 @@ class NBVAgent:
             self._pending = [i for i in self.rng.permutation(len(poses)) if i != j]
             return rec
         t1 = time.perf_counter()
-        rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), obs, rec.timings_ms)
+        rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), o.intrinsics,
+                                               rec.timings_ms)
         rec.timings_ms["nbv_evaluation"] = (time.perf_counter() - t1) * 1e3
         order = np.argsort([c.score for c in rec.candidates], kind="stable")
         rec.chosen = int(order[0])
@@ -350,7 +354,8 @@ class NBVAgent:
         return im
 
     def score_candidates(self, poses: Sequence[NDArray], T_base_obj: NDArray | list[tuple[NDArray, float]],
-                         obs: dict, timings_ms: dict[str, float] | None = None) -> list[CandidateScore]:
+                         intrinsics: CameraIntrinsics, timings_ms: dict[str, float] | None = None
+                         ) -> list[CandidateScore]:
         """Imagine every candidate view and score it (``S = lam * H + (1 - lam) * p_amb``).
 
         ``T_base_obj``: the estimate, or a list of ``(pose, weight)`` hypotheses whose
@@ -365,7 +370,7 @@ class NBVAgent:
         tm: dict[str, float] = {}
         first: list[ImaginedView] = []
         for k, (T_obj, w) in enumerate(hyps):
-            Hk, pk, views = self._score_one(poses, T_obj, obs, tm)
+            Hk, pk, views = self._score_one(poses, T_obj, intrinsics, tm)
             H += w * Hk
             p += w * pk
             if k == 0:
@@ -376,11 +381,10 @@ class NBVAgent:
         return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), first[i].visible,
                                first[i].crop) for i, T in enumerate(poses)]
 
-    def _score_one(self, poses: Sequence[NDArray], T_base_obj: NDArray, obs: dict, tm: dict[str, float]):
+    def _score_one(self, poses: Sequence[NDArray], T_base_obj: NDArray, intrinsics: CameraIntrinsics,
+                   tm: dict[str, float]):
         lam = self.config.lam
-        K = obs["intrinsics"]
-        intr = K if isinstance(K, CameraIntrinsics) else _intrinsics_of(obs)
-        im = self.imagination(intr)
+        im = self.imagination(intrinsics)
         t0 = time.perf_counter()
         views: list[ImaginedView] = [im.imagine(T, T_base_obj) for T in poses]
         t1 = time.perf_counter()
@@ -412,14 +416,8 @@ class NBVAgent:
 
 
 def _same_view(T_a: NDArray, T_b: NDArray, trans_m: float = 1e-3, rot_deg: float = 0.5) -> bool:
-    c = np.clip((np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1) / 2, -1, 1)
-    return bool(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) < trans_m and np.degrees(np.arccos(c)) < rot_deg)
-
-
-def _intrinsics_of(obs: dict) -> CameraIntrinsics:
-    K = np.asarray(obs["intrinsics"], dtype=float)
-    H, W = np.asarray(obs["depth"]).shape[:2]
-    return CameraIntrinsics(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    dt, dr = pose_error(T_a, T_b)
+    return dt < trans_m and dr < rot_deg
 
 
 class ActivePoseAgent(NBVAgent):

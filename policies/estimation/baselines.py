@@ -15,11 +15,12 @@ Every NBV variant starts a move only when the current view is judged ambiguous
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import numpy as np
 
-from activepose_envs.perception.protocol import PoseEstimator
+from activepose_envs.perception.protocol import Observation, PoseEstimator
 
 from .agent import ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
 
@@ -31,14 +32,9 @@ class FixedViewAgent(NBVAgent):
 
     def __init__(self, part, estimator: PoseEstimator | None = None, config: ActivePoseConfig = ActivePoseConfig(),
                  **kwargs: Any):
-        self._no_assessor = True
         super().__init__(part, assessor=_NoAssessor(), estimator=estimator, config=config, max_moves=0, **kwargs)
 
     def _evaluate_current(self, obs: dict) -> ViewRecord:
-        import time
-
-        from activepose_envs.perception.protocol import Observation
-
         t0 = time.perf_counter()
         hyp = self.estimator.estimate(Observation.from_env(obs))
         T_cam = np.asarray(obs["camera_pose"], dtype=float)
