@@ -5,7 +5,12 @@ Used for the offline canonical views (paper Sec. IV-A), estimator calibration, a
 a camera with given intrinsics, optionally resting on a table plane (so the depth image
 looks like the real one, with the support surface around the part).
 
-The scene is small (one mesh, one plane, one light), so renders are cheap.
+The scene is small (one mesh, one plane, one light), so renders are cheap. It looks like
+the workcell's wrist view (same headlight, the part's ``object_metal`` material, the table
+colour, and the key light ``KEY_LIGHT_HEIGHT`` above the table shining straight down, placed
+in the table's frame at every render because here the camera is fixed and the scene moves):
+the RGB crops of canonical views, assessor training views and imagined views must come from
+the same image distribution as the real crops the assessor judges.
 """
 
 from __future__ import annotations
@@ -28,7 +33,13 @@ class ObjectSceneConfig:
     with_table: bool = True
     table_rgba: tuple[float, float, float, float] = (0.55, 0.45, 0.36, 1.0)
     object_rgba: tuple[float, float, float, float] = (0.62, 0.64, 0.68, 1.0)
+    object_specular: float = 0.6  # the workcell's ``object_metal`` material
+    object_shininess: float = 0.5
     max_size: tuple[int, int] = (640, 480)
+
+
+#: Height of the workcell's key light above the table top (``workcell.build_workcell_spec``).
+KEY_LIGHT_HEIGHT = 2.2
 
 
 class ObjectScene:
@@ -53,7 +64,8 @@ class ObjectScene:
         spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
         spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
         spec.visual.headlight.specular = [0.1, 0.1, 0.1]
-        spec.worldbody.add_light(name="key", pos=[0, 0, 2.0], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6],
+        # pos/dir are set per render from the table frame (see render()).
+        spec.worldbody.add_light(name="key", pos=[0, 0, KEY_LIGHT_HEIGHT], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6],
                                  specular=[0.2, 0.2, 0.2], castshadow=False, mode=mujoco.mjtCamLight.mjCAMLIGHT_FIXED)
         spec.add_mesh(
             name="part",
@@ -61,8 +73,10 @@ class ObjectScene:
             userface=np.asarray(mesh.faces, dtype=np.int32).ravel().tolist(),
         )
         obj = spec.worldbody.add_body(name="object", mocap=True)
+        spec.add_material(name="object_metal", rgba=list(config.object_rgba), specular=config.object_specular,
+                          shininess=config.object_shininess)
         obj.add_geom(name="object", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="part",
-                     rgba=list(config.object_rgba), contype=0, conaffinity=0)
+                     material="object_metal", contype=0, conaffinity=0)
         table = spec.worldbody.add_body(name="table", mocap=True)
         table.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[1.0, 1.0, 0.01], pos=[0, 0, -0.01],
                        rgba=list(config.table_rgba), contype=0, conaffinity=0)
@@ -118,6 +132,10 @@ class ObjectScene:
             T_world_table = T_world_cvcam @ np.asarray(T_cam_table, dtype=float)
             self.data.mocap_pos[1] = T_world_table[:3, 3]
             self.data.mocap_quat[1] = matrix_to_quat_wxyz(T_world_table[:3, :3])
+            # The key light hangs above the table and shines along -up, as in the workcell.
+            up = T_world_table[:3, 2]
+            self.model.light_pos[0] = T_world_table[:3, 3] + KEY_LIGHT_HEIGHT * up
+            self.model.light_dir[0] = -up
         else:
             self.data.mocap_pos[1] = [0.0, 0.0, -1e3]
         mujoco.mj_forward(self.model, self.data)
@@ -156,4 +174,4 @@ def table_frame_under(T_cam_obj: NDArray, mesh: trimesh.Trimesh, up_obj: NDArray
     return np.asarray(T_cam_obj) @ T_obj_table
 
 
-__all__ = ["ObjectScene", "ObjectSceneConfig", "table_frame_under"]
+__all__ = ["KEY_LIGHT_HEIGHT", "ObjectScene", "ObjectSceneConfig", "table_frame_under"]

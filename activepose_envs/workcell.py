@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from . import assets
 from .camera import D435_COLOR_640x480, D435_SENSOR_SIZE, CameraIntrinsics, camera_intrinsics
 from .geometry import R_MJCAM_CVCAM, make_pose, matrix_to_quat_wxyz
+from .object_scene import KEY_LIGHT_HEIGHT
 
 SENSING = "sensing/"
 MANIP = "manip/"
@@ -238,7 +239,7 @@ def build_spec(
     wb = spec.worldbody
     # Lighting: the headlight plus one key light from above (each light costs ~20% of the
     # software-rendering frame rate); shadows only when asked.
-    wb.add_light(name="key", pos=[0.2, 0.0, 2.2], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6],
+    wb.add_light(name="key", pos=[0.2, 0.0, KEY_LIGHT_HEIGHT], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6],
                  specular=[0.2, 0.2, 0.2], castshadow=config.shadows)
 
     # Floor and table (world z = 0 at the table top).

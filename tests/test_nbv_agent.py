@@ -128,6 +128,13 @@ def test_imagination_matches_the_real_view_at_the_true_pose(setup):
     both = window_real & v.obs.mask & (obs["depth"][v0: v0 + h, u0: u0 + w] > 0) & (v.obs.depth > 0)
     d = np.abs(obs["depth"][v0: v0 + h, u0: u0 + w][both] - v.obs.depth[both])
     assert np.median(d) < 0.003
+    # ...and it looks like the real view (same lights and materials): the assessor is trained on
+    # such renders and judges real crops. Before the lighting was matched, the imagined part and
+    # table were half as bright (median 111 vs 216 on the part).
+    real_rgb = obs["rgb"][v0: v0 + h, u0: u0 + w].astype(float)
+    sim_rgb = v.obs.rgb.astype(float)
+    for region in (window_real & v.obs.mask, ~window_real & ~v.obs.mask):
+        assert np.abs(np.median(real_rgb[region], axis=0) - np.median(sim_rgb[region], axis=0)).max() < 12
     # A pose behind the camera is "not visible", not an error.
     behind = T_base_cam @ np.diag([1.0, 1.0, 1.0, 1.0])
     behind[:3, 3] = T_base_cam[:3, 3] - 0.3 * T_base_cam[:3, 2]

@@ -37,7 +37,7 @@ from ..placement import StablePoses
 from .crops import object_crop
 from .protocol import Observation, PoseEstimator
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: ObjectScene lit and shaded like the workcell (RGB crops changed)
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: trained on ObjectScene crops lit like the workcell
 CROP_SIZE = 224
 
 
