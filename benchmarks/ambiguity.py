@@ -1,7 +1,7 @@
 """Ambiguity-assessor benchmark: how well p_amb predicts the estimator's ambiguity.
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
-                                   [--train-views N] [--no-ablations] [--reuse] [--latency-only]
+                                   [--train-views N] [--env-views N] [--no-ablations] [--reuse] [--latency-only]
 
 Per part (default: the four library parts and two unseen CAD parts written as STLs in
 millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
@@ -15,6 +15,11 @@ calibration (expected calibration error over 10 equal-width bins, and a
 reliability-diagram PNG), the median latency of one ``assess`` call on a batch of 12
 crops (and per crop), and the training time (trained afresh unless ``--reuse``; the
 machine's load average is written beside it).
+The ``env`` columns repeat AUROC and ECE on ``--env-views`` crops of the real wrist camera of
+``ActivePose/Estimation-v0`` (half random, half high-entropy placements, env seeds ``5000 + i``):
+the whole workcell rendered, the images the NBV agent's assessor actually judges, labelled the
+same way from the estimator's estimate on that observation (wrong: against the true pose,
+symmetry-aware as the env scores it).
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
 VLM variants' analogues).  Writes ``ambiguity.md/.csv`` and ``ambiguity_reliability.png``.
@@ -118,6 +123,45 @@ def draw_reliability(panels: list[tuple[str, list[tuple[float, float, int]], flo
     img.save(path)
 
 
+def env_view_metrics(part, estimator, model, n: int, label_threshold: float, seed0: int = 5000) -> dict[str, float]:
+    """AUROC (entropy label, estimator wrong) and ECE of ``model`` on ``n`` real wrist-camera
+    crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
+    import gymnasium as gym
+
+    from activepose_envs.geometry import symmetric_pose_error
+    from activepose_envs.perception import Observation
+    from activepose_envs.perception.crops import object_crop
+
+    crops, H, wrong = [], [], []
+    envs = {pl: gym.make("ActivePose/Estimation-v0", object=part, placement=pl, disable_env_checker=True)
+            for pl in ("random", "high_entropy")}
+    try:
+        for i in range(n):
+            env = envs["random" if i % 2 == 0 else "high_entropy"]
+            obs, info = env.reset(seed=seed0 + i)
+            if int(np.asarray(obs["mask"]).sum()) < 20:
+                continue
+            o = Observation.from_env(obs)
+            hyp = estimator.estimate(o)
+            if not hyp.valid:
+                continue
+            T_est = np.asarray(obs["camera_pose"]) @ hyp.best
+            dt, dr = symmetric_pose_error(T_est, info["privileged"]["T_base_obj"], part.symmetry_transforms())
+            crops.append(object_crop(o.rgb, o.mask))
+            H.append(float(hyp.entropy))
+            wrong.append(dt > 0.005 or dr > 5.0)
+    finally:
+        for env in envs.values():
+            env.close()
+    if not crops:
+        return {"n": 0, "auroc_ent": float("nan"), "auroc_wrong": float("nan"), "ece": float("nan"),
+                "n_amb": 0, "n_wrong": 0}
+    p = np.asarray(model.assess(np.stack(crops)), float)
+    y, w = np.asarray(H) >= label_threshold, np.asarray(wrong, bool)
+    return {"n": len(crops), "n_amb": int(y.sum()), "n_wrong": int(w.sum()), "auroc_ent": auroc(p[y], p[~y]),
+            "auroc_wrong": auroc(p[w], p[~w]), "ece": reliability(p, y.astype(float))[0]}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--objects", nargs="+", default=None,
@@ -126,6 +170,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--views", type=int, default=60, help="held-out evaluation views per part")
     ap.add_argument("--train-views", type=int, default=None, help="override EmbeddedConfig.n_views")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--env-views", type=int, default=40,
+                    help="real wrist-camera crops per part from Estimation-v0 (0: skip the env columns)")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
     ap.add_argument("--latency-only", action="store_true",
@@ -206,6 +252,9 @@ def main(argv: list[str] | None = None) -> None:
             row.insert(7, auroc(p[~fv], p[fv]))
         else:
             row.insert(7, float("nan"))
+        if args.env_views > 0:
+            ev = env_view_metrics(part, est, model, args.env_views, cfg.label_threshold)
+            row += [ev["n"], ev["n_amb"], ev["n_wrong"], ev["auroc_ent"], ev["auroc_wrong"], ev["ece"]]
         if abl:
             row += [abl["canonical"][0], abl["canonical"][1], abl["random"][0], abl["random"][1]]
         rows.append(row)
@@ -215,7 +264,10 @@ def main(argv: list[str] | None = None) -> None:
                   "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
                   "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
                   "load avg (train)", "train crops"]
-        if rows and len(rows[0]) > len(header):
+        if args.env_views > 0:
+            header += ["env views", "env ambiguous", "env top-1 wrong", "env AUROC entropy label",
+                       "env AUROC estimator wrong", "env ECE"]
+        if abl:
             header += ["AUROC ent (2+2 canonical)", "AUROC wrong (2+2 canonical)", "AUROC ent (2+2 random)",
                        "AUROC wrong (2+2 random)"]
         intro = "\n".join([

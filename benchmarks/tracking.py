@@ -1,7 +1,7 @@
 """Active pose tracking in simulation: the paper's Table II layout.
 
     python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion] [--scenarios linear,circular,occlusion,random]
-        [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 0] [--workers 2] [--out DIR]
+        [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR]
         [--checkpoint checkpoints/diffusion_tracker/pretrained_model]
 
 Methods: ``pose_servo``, ``world_camera`` (the classical baselines), ``diffusion`` (ours: the
@@ -14,7 +14,11 @@ one torch thread) and draws the training curve of the checkpoint's ``train.log``
 SR = share of episodes with all N = 200 steps free of pose-loss (the tracker invalid for
 more than 10 consecutive frames, or the part outside the camera's field of view). Trials
 share seeds across methods (paired): trial i of (scenario, object) is the same motion for
-every method. The tracker is the env's fast mode (true pose + calibrated noise, gated by
+every method. The default seeds (10000..) are held out from the demonstrations, which
+``policies.teleop.record`` draws from seed 0 up (``--seed 0``): a seed fixes the motion, so
+evaluating on recorded seeds would test the tracker on its training episodes (the flange).
+A diffusion trial's key includes the checkpoint's content hash, so a new checkpoint never
+reuses an old one's trials. The tracker is the env's fast mode (true pose + calibrated noise, gated by
 the visibility model). Each finished trial is appended to ``<out>/tracking_trials.jsonl``;
 an interrupted run resumes.
 """
@@ -145,7 +149,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenarios", default="linear,circular,occlusion,random")
     ap.add_argument("--objects", default="flange,keyed_shaft,bolt_plate,peg")
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=10000,
+                    help="first trial seed (default 10000: held out from the recorded demonstrations)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
@@ -159,8 +164,18 @@ def main(argv: list[str] | None = None) -> None:
     for s in scenarios:
         if s not in SCENARIO_IDS:
             ap.error(f"unknown scenario {s!r}")
+    ckpt_tag = ""
+    if "diffusion" in methods:
+        import hashlib
+
+        from policies.tracking.diffusion import DEFAULT_CHECKPOINT
+
+        weights = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT) / "model.safetensors"
+        if not weights.is_file():
+            ap.error(f"no diffusion checkpoint at {weights.parent} (model.safetensors missing)")
+        ckpt_tag = "|" + hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
     jobs = [
-        {"key": f"{m}|{s}|{o}|{args.seed + i}", "method": m, "scenario": s, "object": o, "seed": args.seed + i,
+        {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else ""), "method": m, "scenario": s, "object": o, "seed": args.seed + i,
          **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
