@@ -174,12 +174,19 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
     return ctx["agents"][method]
 
 
+#: Bumped when a change outside this file makes earlier trials incomparable; only trials of
+#: the current version are resumed and tabulated. 2: the embedded assessor is trained on
+#: renders lit like the workcell (v1 trials: the ObjectScene lighting bug, archived in
+#: results/archive/).
+RESULTS_VERSION = 2
+
+
 def run_trial(job: dict) -> dict:
     """All methods of one (object, placement, seed) trial, in this worker process."""
     ctx = _setup(job["object"], job["placement"], job["assessor"])
     ctx["est"].clear()
     out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
-           "seed": job["seed"], "assessor": job["assessor"], "methods": {}}
+           "seed": job["seed"], "assessor": job["assessor"], "version": RESULTS_VERSION, "methods": {}}
     for m in job["methods"]:
         agent = _agent(ctx, m, job["assessor"])
         t0 = time.perf_counter()
@@ -425,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
     out_jsonl = args.out / "estimation_trials.jsonl"
     from .common import load_done
 
-    done = load_done(out_jsonl)
+    done = {k: r for k, r in load_done(out_jsonl).items() if r.get("version", 1) == RESULTS_VERSION}
     have = defaultdict(set)
     for r in done.values():
         for m in r["methods"]:
@@ -433,7 +440,8 @@ def main(argv: list[str] | None = None) -> None:
     for j in jobs:
         missing = [m for m in methods if m not in have[(object_label(j["object"]), j["placement"], j["seed"], j["assessor"])]]
         j["methods"] = missing
-        j["key"] = f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
+        j["key"] = (f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
+                    f"|v{RESULTS_VERSION}")
     jobs = [j for j in jobs if j["methods"]]
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "estimation_runs.json"
@@ -443,6 +451,7 @@ def main(argv: list[str] | None = None) -> None:
         runs_path.write_text(json.dumps(runs, indent=1))
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
     records = [r for r in load_done(out_jsonl).values() if r["assessor"] == args.assessor
+               and r.get("version", 1) == RESULTS_VERSION
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
     timing_path = args.out / "estimation_timing.json"
     if args.timing:
