@@ -18,8 +18,8 @@ machine's load average is written beside it).
 The ``env`` columns repeat AUROC and ECE on ``--env-views`` crops of the real wrist camera of
 ``ActivePose/Estimation-v0`` (half random, half high-entropy placements, env seeds ``5000 + i``):
 the whole workcell rendered, the images the NBV agent's assessor actually judges, labelled the
-same way from the estimator's estimate on that observation (wrong: against the true pose,
-symmetry-aware as the env scores it).
+same way from the estimator's estimate on that observation (wrong: > 5 mm or > 5 deg from the
+true pose, the env's success rule).
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
 VLM variants' analogues).  Writes ``ambiguity.md/.csv`` and ``ambiguity_reliability.png``.
@@ -128,7 +128,7 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
     crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
     import gymnasium as gym
 
-    from activepose_envs.geometry import symmetric_pose_error
+    from activepose_envs.geometry import pose_error
     from activepose_envs.perception import Observation
     from activepose_envs.perception.crops import object_crop
 
@@ -146,7 +146,7 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
             if not hyp.valid:
                 continue
             T_est = np.asarray(obs["camera_pose"]) @ hyp.best
-            dt, dr = symmetric_pose_error(T_est, info["privileged"]["T_base_obj"], part.symmetry_transforms())
+            dt, dr = pose_error(T_est, info["privileged"]["T_base_obj"])  # as the env scores success
             crops.append(object_crop(o.rgb, o.mask))
             H.append(float(hyp.entropy))
             wrong.append(dt > 0.005 or dr > 5.0)

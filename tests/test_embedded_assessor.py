@@ -63,15 +63,20 @@ def test_cache_hit_and_invalidation(trained):
     n = EmbeddedAssessor.trainings
     again = EmbeddedAssessor.for_part(part, est, SMALL)
     assert again.from_cache and EmbeddedAssessor.trainings == n
-    assert again.cache_path == cache_path(part, SMALL) and again.cache_path.is_file()
+    assert again.cache_path == cache_path(part, SMALL, est) and again.cache_path.is_file()
     x = np.random.default_rng(0).integers(0, 256, (3, 224, 224, 3), dtype=np.uint8)
     np.testing.assert_allclose(again.assess(x), model.assess(x))
     # a changed config is a different key: trained anew (the 2+2 exemplar ablation: cheap)
     other_cfg = dataclasses.replace(SMALL, exemplars="canonical")
     other = EmbeddedAssessor.for_part(part, est, other_cfg)
     assert not other.from_cache and EmbeddedAssessor.trainings == n + 1
-    assert cache_path(part, other_cfg) != cache_path(part, SMALL)
+    assert cache_path(part, other_cfg, est) != cache_path(part, SMALL, est)
     assert other.info["n_crops"] == 4
+    # labels are the estimator's entropies: another estimator config is another model
+    from activepose_envs.perception import EstimatorConfig
+
+    assert cache_path(part, SMALL, RenderCompareEstimator(part, EstimatorConfig(final_polish_top=0))) \
+        != cache_path(part, SMALL, est)
     p = other.assess(x)
     assert p.shape == (3,) and np.all((p >= 0) & (p <= 1))
 

@@ -134,10 +134,23 @@ def cache_key(part: Part, config: CanonicalConfig, estimator_digest: str) -> str
     return f"{part.content_hash[:16]}-{config.digest()}-{estimator_digest[:12]}-v{CACHE_VERSION}"
 
 
-def _estimator_digest(estimator: PoseEstimator) -> str:
-    cfg = getattr(estimator, "config", None)
-    text = type(estimator).__qualname__ + repr(cfg)
-    return hashlib.sha256(text.encode()).hexdigest()
+def estimator_digest(estimator: PoseEstimator | None) -> str:
+    """Content key of an estimator's behaviour: its type and config (``threads`` excluded: it
+    does not change the result). ``None`` = the default :class:`RenderCompareEstimator`."""
+    import dataclasses
+
+    if estimator is None:
+        from .estimator import EstimatorConfig, RenderCompareEstimator
+
+        name, cfg = RenderCompareEstimator.__qualname__, EstimatorConfig()
+    else:
+        name, cfg = type(estimator).__qualname__, getattr(estimator, "config", None)
+    if dataclasses.is_dataclass(cfg) and any(f.name == "threads" for f in dataclasses.fields(cfg)):
+        cfg = dataclasses.replace(cfg, threads=1)
+    return hashlib.sha256((name + repr(cfg)).encode()).hexdigest()
+
+
+_estimator_digest = estimator_digest
 
 
 def canonical_views(part: Part, estimator: PoseEstimator, config: CanonicalConfig = CanonicalConfig(),

@@ -125,6 +125,14 @@ class EstimatorConfig:
     Sweep: ``sweep_seeds`` (4) best poses of distinct orbits swept in ``sweep_step_deg``
     (10 deg) steps; ``keep_after_coarse`` (24) distinct poses carried along unswept.
 
+    Final polish: the ``final_polish_top`` (8) best distinct poses on the finest grid get
+    ``final_polish_iters`` (6) more ICP iterations at the final correspondence radius and
+    are re-scored there; a pose keeps its polished version only where the score improved.
+    Without it a hypothesis left a few degrees off by the sweep's 10-degree step could rank
+    below a worse-fitting symmetric flip and make the estimate confidently wrong (a peg
+    rolled end over end: H = 0.002 with the correct pose, 0.5 deg off, ranked second at
+    score 0.838 against the truth's 0.900).
+
     Clustering: same cluster within ``cluster_rot_deg`` (7.5 deg) and
     ``cluster_trans_frac`` (0.1).
 
@@ -178,6 +186,8 @@ class EstimatorConfig:
     keep_for_fine: int = 48
     keep_for_final: int = 24
     final_cells: int = 256
+    final_polish_top: int = 8
+    final_polish_iters: int = 6
     cluster_rot_deg: float = 7.5
     cluster_trans_frac: float = 0.1
     temperature: float = 0.0032
@@ -450,8 +460,21 @@ class RenderCompareEstimator:
         if cfg.final_cells > cfg.fine_cells and cfg.keep_for_final > 0:
             best = cluster(cand, s_fine, cfg.cluster_rot_deg, trans_thr, cfg.keep_for_final)
             cand = np.ascontiguousarray(cand[best])
-            s_fine, counts = self._score(cand, prep, self._grid(prep, cfg.final_cells))
+            final = self._grid(prep, cfg.final_cells)
+            s_fine, counts = self._score(cand, prep, final)
+        else:
+            final = fine
         lap("rescore")
+        if cfg.final_polish_top > 0 and cfg.final_polish_iters > 0:
+            idx = cluster(cand, s_fine, cfg.cluster_rot_deg, trans_thr, cfg.final_polish_top)
+            polished = np.ascontiguousarray(cand[idx])
+            self._icp(polished, prep, np.full(cfg.final_polish_iters, end))
+            s_pol, c_pol = self._score(polished, prep, final)
+            better = s_pol > s_fine[idx]
+            cand[idx[better]] = polished[better]
+            s_fine[idx[better]] = s_pol[better]
+            counts[idx[better]] = c_pol[better]
+        lap("polish")
         top = cluster(cand, s_fine, cfg.cluster_rot_deg, trans_thr, cfg.top_n)
         scores = s_fine[top]
         weights = softmax_weights(scores, cfg.temperature)

@@ -533,7 +533,7 @@ class EmbeddedAssessor:
         from activepose_envs.objects import resolve_object
 
         part = resolve_object(part) if not hasattr(part, "mesh") else part
-        path = cache_path(part, config)
+        path = cache_path(part, config, estimator)
         if use_cache and path.is_file():
             m = cls.load(path, config)
             if m is not None:
@@ -552,8 +552,13 @@ def cache_root() -> pathlib.Path:
     return pathlib.Path(os.environ.get("ACTIVEPOSE_CACHE_DIR", pathlib.Path.home() / ".cache" / "activepose_gym")) / "assessor"
 
 
-def cache_path(part, config: EmbeddedConfig) -> pathlib.Path:
-    return cache_root() / f"{part.content_hash[:16]}-{config.digest()}-v{CACHE_VERSION}.npz"
+def cache_path(part, config: EmbeddedConfig, estimator=None) -> pathlib.Path:
+    """Cache file of the model for ``part``: keyed by the part's content, the config, the
+    labelling estimator's behaviour (its labels are the estimator's entropies) and the version."""
+    from activepose_envs.perception.canonical import estimator_digest
+
+    return cache_root() / (f"{part.content_hash[:16]}-{config.digest()}-{estimator_digest(estimator)[:12]}"
+                           f"-v{CACHE_VERSION}.npz")
 
 
 def _labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig):
