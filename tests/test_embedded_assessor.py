@@ -107,12 +107,13 @@ def test_bad_input_raises(trained, bad):
 
 def test_judgement_does_not_depend_on_a_quarter_turn_of_the_camera(trained, labelled_views):
     """The camera roll is random, so p_amb must not depend on it: a 90/180/270-degree roll of
-    the crop gives the same p_amb (the features are exactly invariant to quarter turns)."""
+    the crop gives the same p_amb (the features are exactly invariant to quarter turns, up to
+    float rounding in the summed histograms)."""
     model = trained[2]
     crops = np.concatenate(labelled_views)[:6]
     p = model.assess(crops)
     for k in (1, 2, 3):
-        np.testing.assert_allclose(model.assess(np.ascontiguousarray(np.rot90(crops, k, axes=(1, 2)))), p, atol=1e-6)
+        np.testing.assert_allclose(model.assess(np.ascontiguousarray(np.rot90(crops, k, axes=(1, 2)))), p, atol=1e-4)
 
 
 @pytest.mark.parametrize("kwargs", [dict(exemplars="nope"), dict(n_views=-1), dict(label_softness=-0.1),
