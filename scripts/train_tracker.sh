@@ -3,16 +3,11 @@
 #
 #   scripts/train_tracker.sh [OUTPUT_DIR] [STEPS] [DATASET_ROOT] [extra lerobot-train args...]
 #
-# DATASET_ROOT is the relative-representation copy of the recorded demonstrations (flange-frame
-# delta actions, the part pose also in the flange frame; policies/tracking/representation.py),
-# made in two steps: a state-only copy with lerobot's own tool (the policy is conditioned on
-# poses only, as in the paper), then the conversion:
+# DATASET_ROOT is a state-only copy of the recorded demonstrations (the wrist video feature
+# removed with lerobot's own tool, so the policy is conditioned on poses only, as in the paper):
 #   lerobot-edit-dataset --repo_id local/activepose_tracking --root data/activepose_tracking \
 #     --new_repo_id local/activepose_tracking_state --new_root data/activepose_tracking_state \
 #     --operation.type remove_feature --operation.feature_names "['observation.images.wrist']"
-#   python -m policies.tracking.representation --src data/activepose_tracking_state \
-#     --dst data/activepose_tracking_relative
-# (REPO_ID names the dataset; the absolute state-only copy also trains, as the first checkpoint did.)
 #
 # Policy: H = n_obs_steps = 5 frames of (observation.state = bTe, observation.environment_state =
 # bTo + validity), both xyz + R6D. LeRobot's action horizon starts at the oldest observed frame,
@@ -25,13 +20,12 @@
 set -euo pipefail
 OUT=${1:-outputs/train/diffusion_tracker}
 STEPS=${2:-2000}
-ROOT=${3:-data/activepose_tracking_relative}
-REPO_ID=${REPO_ID:-local/$(basename "$ROOT")}
+ROOT=${3:-data/activepose_tracking_state}
 shift $(( $# < 3 ? $# : 3 ))
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
 exec "$LEROBOT_TRAIN" \
-  --dataset.repo_id="$REPO_ID" --dataset.root="$ROOT" \
+  --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
   --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
   --policy.n_obs_steps=5 --policy.horizon=14 --policy.n_action_steps=5 --policy.drop_n_last_frames=5 \
   --policy.down_dims='[128]' --policy.diffusion_step_embed_dim=64 \

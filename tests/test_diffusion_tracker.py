@@ -101,23 +101,15 @@ def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(t
     # Any teleoperator will do for a smoke run; Pose-Servo is the cheapest.
     rec.record_episode(env, PoseServoPolicy(), seed=0, task="track", keep_failed=True)
     rec.finalize()
-    # the shipped pipeline: the relative-representation copy is what lerobot-train sees
-    from policies.tracking.representation import relative_dataset
-
-    rel = tmp_path / "demos_relative"
-    info = relative_dataset(root, rel, "local/tiny_relative", "local/tiny")
-    assert info["episodes"] == 1 and info["frames"] == 20
     out = tmp_path / "train"
-    envvars = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LOG_FREQ": "1",
-               "REPO_ID": "local/tiny_relative"}
-    res = subprocess.run([str(REPO / "scripts" / "train_tracker.sh"), str(out), "2", str(rel),
+    envvars = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LOG_FREQ": "1"}
+    res = subprocess.run([str(REPO / "scripts" / "train_tracker.sh"), str(out), "2", str(root),
                           "--batch_size=4", "--num_workers=0"], cwd=REPO, env=envvars,
                          capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file()
     tracker = DiffusionTracker(ckpt)
-    assert tracker.representation == "relative"
     obs, info = env.reset(seed=3)
     tracker.reset(obs, info)
     for _ in range(6):

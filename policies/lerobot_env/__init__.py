@@ -8,10 +8,7 @@
 ``activepose`` env type (and, through :mod:`activepose_envs`, the gymnasium ids). The env's
 ``agent_pos`` maps to ``observation.state`` and ``environment_state`` to
 ``observation.environment_state``, the dataset features of the recorded demonstrations;
-``info["is_success"]`` is LeRobot's success signal. ``--env.representation=relative`` (the
-default, what the shipped checkpoint is trained on) wraps each env in
-:class:`policies.tracking.representation.RelativeTrackingWrapper` (19-wide environment state,
-flange-frame delta actions); ``absolute`` runs the env as recorded. The env postprocessor projects each
+``info["is_success"]`` is LeRobot's success signal. The env postprocessor projects each
 action's R6D part onto a rotation (Gram-Schmidt), since the env rejects non-orthonormal
 targets and a network's raw R6D output is not exactly orthonormal. Note: ``lerobot-eval`` executes a stock
 diffusion checkpoint the LeRobot way (the first ``n_action_steps`` of each horizon); the
@@ -30,7 +27,6 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.pipeline import ActionProcessorStep, ProcessorStepRegistry
 
 import activepose_envs  # noqa: F401  (registers the ActivePose/* gymnasium ids)
-from policies.tracking.representation import ENV_DIM_ABSOLUTE, ENV_DIM_RELATIVE, RelativeTrackingWrapper
 
 TASKS = ("TrackLinear-v0", "TrackCircular-v0", "TrackOcclusion-v0", "TrackRandom-v0")
 
@@ -62,7 +58,6 @@ class ActivePoseTrackingEnv(EnvConfig):
     episode_length: int = 200
     object: str = "flange"
     tracker: str = "fast"
-    representation: str = "relative"  # or "absolute" (policies/tracking/representation.py)
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             "action": PolicyFeature(type=FeatureType.ACTION, shape=(9,)),
@@ -81,30 +76,6 @@ class ActivePoseTrackingEnv(EnvConfig):
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"--env.task must be one of {TASKS}, got {self.task!r}")
-        if self.representation not in ("relative", "absolute"):
-            raise ValueError(f"--env.representation must be 'relative' or 'absolute', got {self.representation!r}")
-        width = ENV_DIM_RELATIVE if self.representation == "relative" else ENV_DIM_ABSOLUTE
-        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(width,))
-
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        """LeRobot's single-task vector env; in the relative representation each env is wrapped."""
-        if self.representation != "relative":
-            return super().create_envs(n_envs, use_async_envs)
-        import gymnasium as gym
-
-        def make_one():
-            return RelativeTrackingWrapper(gym.make(self.gym_id, disable_env_checker=self.disable_env_checker,
-                                                    **self.gym_kwargs))
-
-        env_cls = gym.vector.AsyncVectorEnv if (use_async_envs and n_envs > 1) else gym.vector.SyncVectorEnv
-        extra = {"context": "forkserver"} if env_cls is gym.vector.AsyncVectorEnv else {}
-        try:
-            from gymnasium.vector import AutoresetMode
-
-            vec = env_cls([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP, **extra)
-        except ImportError:
-            vec = env_cls([make_one] * n_envs, **extra)
-        return {self.type: {0: vec}}
 
     @property
     def package_name(self) -> str:

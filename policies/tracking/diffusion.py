@@ -9,11 +9,6 @@ diffusion``); this module only changes how the trained model is *executed*:
 * The model samples a horizon by DDIM denoising. LeRobot's horizon starts at the oldest observed
   frame, so the ``K`` future poses ``bTe^{t+1:t+K}`` are ``horizon[H-1 : H-1+K]`` (the action at
   frame ``t`` is the flange target reached at ``t+1``).
-* Two representations (:mod:`.representation`), told apart by the checkpoint's
-  ``observation.environment_state`` width: *relative* (19: the part pose also in the flange
-  frame; actions are flange-frame deltas, composed into the K future poses from the current
-  flange pose) -- the shipped checkpoint's -- and *absolute* (10: base-frame targets, the
-  first checkpoint's).
 * Unlike LeRobot's ``select_action`` (the *first* ``n_action_steps``), we keep the *last*
   ``k_h`` poses ``bTe^{t+K-k_h+1:t+K}``, time-parameterise the path from the current ``bTe``
   through them over ``k_h`` control periods (uniform in a combined translation + rotation arc
@@ -32,8 +27,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, rotation_log, vec9_to_pose
-
-from .representation import ENV_DIM_ABSOLUTE, ENV_DIM_RELATIVE, compose_deltas, relative_env_state
 
 #: The checkpoint shipped with the project (made by scripts/train_tracker.sh).
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion_tracker" / "pretrained_model"
@@ -147,12 +140,6 @@ class DiffusionTracker:
         if missing or pc.image_features:
             raise ValueError(f"expected a state-only policy on {STATE_KEY} + {ENV_KEY}; inputs are "
                              f"{sorted(pc.input_features)}")
-        env_dim = int(pc.input_features[ENV_KEY].shape[0])
-        if env_dim not in (ENV_DIM_ABSOLUTE, ENV_DIM_RELATIVE):
-            raise ValueError(f"{ENV_KEY} of width {env_dim}: expected {ENV_DIM_ABSOLUTE} (absolute targets) or "
-                             f"{ENV_DIM_RELATIVE} (relative representation, policies/tracking/representation.py)")
-        #: "relative" (flange-frame deltas) or "absolute" (base-frame targets)
-        self.representation = "relative" if env_dim == ENV_DIM_RELATIVE else "absolute"
         self.preprocessor, self.postprocessor = make_pre_post_processors(pc, pretrained_path=str(path))
         self._torch = torch
         self._generator = torch.Generator(device=config.device)
@@ -165,11 +152,10 @@ class DiffusionTracker:
 
     # ------------------------------------------------------------------ model
     def predict_horizon(self, states: NDArray, env_states: NDArray) -> NDArray:
-        """Denoise the ``K`` future flange poses ``(K, 9)`` (base frame) from ``H`` frames of history.
+        """Denoise the ``K`` future flange poses ``(K, 9)`` from ``H`` frames of history.
 
         ``states`` ``(H, 9)``: ``bTe`` history, oldest first; ``env_states`` ``(H, 10)``:
-        ``bTo`` + validity history (the env's observations; a relative checkpoint's inputs and
-        outputs are converted here).
+        ``bTo`` + validity history.
         """
         torch = self._torch
         H, K = self.config.history, self.config.prediction_horizon
@@ -178,10 +164,7 @@ class DiffusionTracker:
         if states.shape != (H, 9) or env_states.shape != (H, 10):
             raise ValueError(f"history must be ({H}, 9) states and ({H}, 10) environment states, got "
                              f"{states.shape} and {env_states.shape}")
-        model_env = env_states
-        if self.representation == "relative":
-            model_env = relative_env_state(states, env_states).astype(np.float32)
-        batch = {STATE_KEY: torch.from_numpy(states)[None], ENV_KEY: torch.from_numpy(model_env)[None]}
+        batch = {STATE_KEY: torch.from_numpy(states)[None], ENV_KEY: torch.from_numpy(env_states)[None]}
         batch = self.preprocessor(batch)
         with torch.no_grad():
             model = self.policy.diffusion
@@ -191,10 +174,7 @@ class DiffusionTracker:
             future = sample[:, H - 1:H - 1 + K]
             future = self.postprocessor(future)
         self.n_calls += 1
-        out = future[0].cpu().numpy().astype(np.float64)
-        if self.representation == "relative":
-            out = compose_deltas(vec9_to_pose(states[-1]), out)
-        return out
+        return future[0].cpu().numpy().astype(np.float64)
 
     def seed(self, seed: int) -> None:
         """Re-seed the diffusion sampling noise (reproducible, paired trials)."""
