@@ -59,6 +59,25 @@ def _setup(method_name: str, job: dict):
     return _CACHE[key]
 
 
+#: Bumped when a change outside this file makes earlier trials incomparable; only trials of
+#: the current version are resumed and tabulated. 2: the assessor judges real crops in its
+#: training distribution (ObjectScene lighting fix) and the estimator's final polish (v1 trials
+#: archived in results/archive/).
+RESULTS_VERSION = 2
+
+
+def _checkpoint_tag(checkpoint: str | None) -> str:
+    """Content hash of the diffusion checkpoint a method uses (part of its trials' keys)."""
+    import hashlib
+
+    from policies.tracking.diffusion import DEFAULT_CHECKPOINT
+
+    weights = pathlib.Path(checkpoint or DEFAULT_CHECKPOINT) / "model.safetensors"
+    if not weights.is_file():
+        raise SystemExit(f"no diffusion checkpoint at {weights.parent} (model.safetensors missing)")
+    return hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+
+
 def run_one(job: dict) -> dict:
     from policies.assembly.methods import run_episode
 
@@ -67,7 +86,7 @@ def run_one(job: dict) -> dict:
         camera_policy.tracker.seed(job["seed"])  # paired, reproducible diffusion sampling
     t0 = time.perf_counter()
     rec = run_episode(env, agent, camera_policy, seed=job["seed"])
-    rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera,
+    rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera, version=RESULTS_VERSION,
                agent=type(agent).__name__, wall_s=time.perf_counter() - t0)
     ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
     if ckpt is not None:  # which diffusion checkpoint (path + content hash)
@@ -128,8 +147,12 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"unknown method(s) {unknown}; choose from {sorted(METHODS)}")
     if args.trials < 1:
         raise SystemExit("--trials must be >= 1")
-    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}", "method": m, "seed": s,
-             "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera}
+    def camera_of(m: str) -> str:
+        return (args.activepose_camera or METHODS[m].camera) if m == "activepose" else METHODS[m].camera
+
+    tag = {m: (_checkpoint_tag(args.checkpoint) if camera_of(m) == "diffusion" else "") for m in methods}
+    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{RESULTS_VERSION}",
+             "method": m, "seed": s, "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera}
             for m in methods for s in range(args.seed, args.seed + args.trials)]
     from .common import load_done
 
@@ -143,8 +166,14 @@ def main(argv: list[str] | None = None) -> None:
     run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
-    results = [r for r in load_done(jsonl).values()
-               if r["method"] in methods and args.seed <= r["seed"] < args.seed + args.trials]
+    diffusion_tag = _checkpoint_tag(args.checkpoint)
+
+    def current(r: dict) -> bool:  # this version, these methods and seeds; diffusion trials of this checkpoint
+        return (r.get("version", 1) == RESULTS_VERSION and r["method"] in methods
+                and args.seed <= r["seed"] < args.seed + args.trials
+                and (r.get("camera") != "diffusion" or r["key"].split("|")[3] == diffusion_tag))
+
+    results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)
     runs = runs_log.read_text().strip() if runs_log.is_file() else provenance("benchmarks.assembly")
     intro = "\n".join([
