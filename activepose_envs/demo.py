@@ -128,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         from policies.tracking.demo import run_tracking_demo
 
         print(f"\n== active pose tracking ({args.scenario}, shipped diffusion-policy checkpoint) ==")
-        run_tracking_demo(scenario=args.scenario, object=args.object, seed=args.seed)
+        # 10000 + seed: a motion the demonstrations (recorded from seed 0 up) never showed the tracker
+        run_tracking_demo(scenario=args.scenario, object=args.object, seed=10_000 + args.seed)
     return 0
 
 

@@ -146,5 +146,5 @@ def test_shipped_checkpoint_loads_and_acts_within_the_size_budget():
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
     from policies.tracking.demo import run_tracking_demo
 
-    out = run_tracking_demo(scenario="linear", object="flange", seed=0, verbose=False)
+    out = run_tracking_demo(scenario="linear", object="flange", seed=10_000, verbose=False)  # held-out motion
     assert out["success"], out
