@@ -140,7 +140,7 @@ def test_shipped_checkpoint_loads_and_acts_within_the_size_budget():
 
 
 @_NO_CKPT
-@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 10 epochs on CPU (paper: 2,000) and "
+@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 20 epochs on CPU (paper: 2,000) and "
                    "loses the part within tens of steps; see benchmarks/results/tracking.md. Remove this marker "
                    "when a better-trained checkpoint ships (strict: an unexpected pass fails).")
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
