@@ -128,6 +128,7 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
     crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
     import gymnasium as gym
 
+    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
     from activepose_envs.geometry import pose_error
     from activepose_envs.perception import Observation
     from activepose_envs.perception.crops import object_crop
@@ -149,7 +150,7 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
             dt, dr = pose_error(T_est, info["privileged"]["T_base_obj"])  # as the env scores success
             crops.append(object_crop(o.rgb, o.mask))
             H.append(float(hyp.entropy))
-            wrong.append(dt > 0.005 or dr > 5.0)
+            wrong.append(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
     finally:
         for env in envs.values():
             env.close()
@@ -180,6 +181,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     import activepose_envs  # noqa: F401  (selects the GL backend)
+    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
     from activepose_envs.geometry import pose_error
     from activepose_envs.objects import resolve_object
     from activepose_envs.perception import RenderCompareEstimator
@@ -226,7 +228,8 @@ def main(argv: list[str] | None = None) -> None:
         crops, H, views = render_labelled_views(part, est, args.views, 1000 + args.seed + i, cfg, keep_views=True)
         p = np.asarray(model.assess(crops), float)
         y = H >= cfg.label_threshold
-        wrong = np.array([(lambda e: e[0] > 0.005 or e[1] > 5.0)(pose_error(h.best, v.T_cam_obj)) for v, h in views])
+        wrong = np.array([(lambda e: e[0] > SUCCESS_TRANS_TOL or e[1] > SUCCESS_ROT_TOL_DEG)(pose_error(h.best, v.T_cam_obj))
+                          for v, h in views])
         ece, bins = reliability(p, y.astype(float))
         lat = []
         for r in range(30):

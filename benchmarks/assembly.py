@@ -68,14 +68,12 @@ RESULTS_VERSION = 2
 
 def _checkpoint_tag(checkpoint: str | None) -> str:
     """Content hash of the diffusion checkpoint a method uses (part of its trials' keys)."""
-    import hashlib
+    from policies.tracking.diffusion import checkpoint_digest
 
-    from policies.tracking.diffusion import DEFAULT_CHECKPOINT
-
-    weights = pathlib.Path(checkpoint or DEFAULT_CHECKPOINT) / "model.safetensors"
-    if not weights.is_file():
-        raise SystemExit(f"no diffusion checkpoint at {weights.parent} (model.safetensors missing)")
-    return hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+    try:
+        return checkpoint_digest(checkpoint)
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
 
 
 def run_one(job: dict) -> dict:
@@ -90,10 +88,9 @@ def run_one(job: dict) -> dict:
                agent=type(agent).__name__, wall_s=time.perf_counter() - t0)
     ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
     if ckpt is not None:  # which diffusion checkpoint (path + content hash)
-        import hashlib
+        from policies.tracking.diffusion import checkpoint_digest
 
-        digest = hashlib.sha256((pathlib.Path(ckpt) / "model.safetensors").read_bytes()).hexdigest()[:12]
-        rec["checkpoint"] = f"{ckpt} (model.safetensors sha256 {digest})"
+        rec["checkpoint"] = f"{ckpt} (model.safetensors sha256 {checkpoint_digest(ckpt)})"
     return rec
 
 

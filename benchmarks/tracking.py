@@ -166,14 +166,12 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(f"unknown scenario {s!r}")
     ckpt_tag = ""
     if "diffusion" in methods:
-        import hashlib
+        from policies.tracking.diffusion import checkpoint_digest
 
-        from policies.tracking.diffusion import DEFAULT_CHECKPOINT
-
-        weights = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT) / "model.safetensors"
-        if not weights.is_file():
-            ap.error(f"no diffusion checkpoint at {weights.parent} (model.safetensors missing)")
-        ckpt_tag = "|" + hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+        try:
+            ckpt_tag = "|" + checkpoint_digest(args.checkpoint)
+        except FileNotFoundError as e:
+            ap.error(str(e))
     jobs = [
         {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else ""), "method": m, "scenario": s, "object": o, "seed": args.seed + i,
          **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {})}

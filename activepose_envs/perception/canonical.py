@@ -150,13 +150,11 @@ def estimator_digest(estimator: PoseEstimator | None) -> str:
     return hashlib.sha256((name + repr(cfg)).encode()).hexdigest()
 
 
-_estimator_digest = estimator_digest
-
 
 def canonical_views(part: Part, estimator: PoseEstimator, config: CanonicalConfig = CanonicalConfig(),
                     use_cache: bool = True) -> CanonicalViews:
     """Compute (or load from the cache) the canonical views of ``part``."""
-    key = cache_key(part, config, _estimator_digest(estimator))
+    key = cache_key(part, config, estimator_digest(estimator))
     d = cache_root() / key
     if use_cache:
         loaded = _load(d, part, config, key)

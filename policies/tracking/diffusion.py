@@ -17,6 +17,8 @@ diffusion``); this module only changes how the trained model is *executed*:
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import pathlib
 from collections import deque
@@ -30,6 +32,22 @@ from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_ve
 
 #: The checkpoint shipped with the project (made by scripts/train_tracker.sh).
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion_tracker" / "pretrained_model"
+
+@functools.lru_cache(maxsize=8)
+def _digest_of(weights: pathlib.Path, size: int, mtime_ns: int) -> str:
+    return hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+
+
+def checkpoint_digest(checkpoint: str | os.PathLike | None = None) -> str:
+    """First 12 hex digits of the SHA-256 of a checkpoint's ``model.safetensors`` (default: the
+    shipped one): what benchmark trial keys and records name a checkpoint by. Hashed once per
+    file version and process. ``FileNotFoundError`` when the weights are missing."""
+    weights = pathlib.Path(checkpoint or DEFAULT_CHECKPOINT) / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"no diffusion checkpoint at {weights.parent} (model.safetensors missing)")
+    st = weights.stat()
+    return _digest_of(weights.resolve(), st.st_size, st.st_mtime_ns)
+
 
 STATE_KEY = "observation.state"
 ENV_KEY = "observation.environment_state"
@@ -217,5 +235,5 @@ class DiffusionTracker:
         return self._queue.popleft()
 
 
-__all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "receding_horizon_targets",
+__all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "checkpoint_digest", "receding_horizon_targets",
            "tail_segment"]
