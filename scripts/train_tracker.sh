@@ -9,14 +9,16 @@
 #     --new_repo_id local/activepose_tracking_state --new_root data/activepose_tracking_state \
 #     --operation.type remove_feature --operation.feature_names "['observation.images.wrist']"
 #
-# Policy: H = n_obs_steps = 5 frames of (observation.state = bTe, observation.environment_state =
-# bTo + validity), both xyz + R6D. LeRobot's action horizon starts at the oldest observed frame,
-# so K = 10 future poses need horizon = (H - 1) + K = 14, which the one-level U-Net
-# (down_dims=[128], downsampling factor 2) accepts. Epsilon-prediction MSE (Eq. 5), 100 training
-# timesteps, DDIM with 10 steps at inference. ENV is added to the normalisation mapping (LeRobot
-# leaves observation.environment_state unnormalised otherwise). Optimiser: AdamW, batch 40,
-# lr 3e-4 (paper); the paper trains 2,000 epochs (400k steps of 40 frames on 8,000 frames),
-# far beyond these 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
+# Policy: the activepose_diffusion plugin (policies/tracking/lerobot_policy: LeRobot's diffusion
+# policy with positions relative to the current flange, and Alg. 2's last-k_h execution), its
+# defaults the paper's: H = n_obs_steps = 5 frames of (observation.state = bTe,
+# observation.environment_state = bTo + validity), both xyz + R6D; LeRobot's action horizon
+# starts at the oldest observed frame, so K = 10 future poses need horizon = (H - 1) + K = 14,
+# which the one-level U-Net (down_dims=[128], downsampling factor 2) accepts. Epsilon-prediction
+# MSE (Eq. 5), 100 training timesteps, DDIM with 10 steps at inference. Positions are scaled by the
+# model (relative ones cannot use the dataset's absolute min/max), R6D is in [-1, 1] already.
+# Optimiser: AdamW, batch 40, lr 3e-4 (paper); the paper trains 2,000 epochs, far beyond these
+# 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
 set -euo pipefail
 OUT=${1:-outputs/train/diffusion_tracker}
 STEPS=${2:-2000}
@@ -26,12 +28,8 @@ export HF_HUB_OFFLINE=1 WANDB_MODE=disabled OMP_NUM_THREADS=${OMP_NUM_THREADS:-1
 LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
 exec "$LEROBOT_TRAIN" \
   --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
-  --policy.type=diffusion --policy.device=cpu --policy.push_to_hub=false \
-  --policy.n_obs_steps=5 --policy.horizon=14 --policy.n_action_steps=5 --policy.drop_n_last_frames=5 \
-  --policy.down_dims='[128]' --policy.diffusion_step_embed_dim=64 \
-  --policy.noise_scheduler_type=DDIM --policy.num_train_timesteps=100 --policy.num_inference_steps=10 \
-  --policy.prediction_type=epsilon \
-  --policy.normalization_mapping='{"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"}' \
+  --policy.discover_packages_path=policies.tracking.lerobot_policy \
+  --policy.type=activepose_diffusion --policy.device=cpu --policy.push_to_hub=false \
   --use_policy_training_preset=false \
   --optimizer.type=adamw --optimizer.lr=3e-4 --optimizer.weight_decay=1e-6 --optimizer.grad_clip_norm=10 \
   --scheduler.type=diffuser --scheduler.name=cosine --scheduler.num_warmup_steps=200 \

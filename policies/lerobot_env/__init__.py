@@ -10,10 +10,11 @@
 ``observation.environment_state``, the dataset features of the recorded demonstrations;
 ``info["is_success"]`` is LeRobot's success signal. The env postprocessor projects each
 action's R6D part onto a rotation (Gram-Schmidt), since the env rejects non-orthonormal
-targets and a network's raw R6D output is not exactly orthonormal. Note: ``lerobot-eval`` executes a stock
-diffusion checkpoint the LeRobot way (the first ``n_action_steps`` of each horizon); the
-paper's last-``k_h`` execution is :class:`policies.tracking.diffusion.DiffusionTracker`
-(used by ``benchmarks.tracking`` and the demo).
+targets and a network's raw R6D output is not exactly orthonormal. It also registers the
+``activepose_diffusion`` policy type (:mod:`policies.tracking.lerobot_policy`), whose
+``select_action`` executes the paper's last ``k_h`` poses, time-parameterised from the current
+pose, as :class:`policies.tracking.diffusion.DiffusionTracker` does (a stock LeRobot
+``diffusion`` checkpoint runs the LeRobot way: the first ``n_action_steps`` of each horizon).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.pipeline import ActionProcessorStep, ProcessorStepRegistry
 
 import activepose_envs  # noqa: F401  (registers the ActivePose/* gymnasium ids)
+import policies.tracking.lerobot_policy  # noqa: F401  (registers the activepose_diffusion policy type)
 
 TASKS = ("TrackLinear-v0", "TrackCircular-v0", "TrackOcclusion-v0", "TrackRandom-v0")
 

@@ -2,11 +2,15 @@
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
+        [--state-only]
 
 Per scenario it records ``--episodes`` successful demonstrations (~200 frames at 10 Hz) of
 the scripted expert (or you, with ``--teleop keyboard`` in the MuJoCo viewer). Interrupt
 with Ctrl-C at any time: finished episodes are kept, and running the same command again
-resumes, appending only what is missing. Open the result with
+resumes, appending only what is missing (progress is kept per object and scenario, so
+several ``--object`` runs into one root make one multi-part dataset). ``--state-only``
+records no wrist video (``observation.state``, ``observation.environment_state`` and
+``action`` only: what the diffusion tracker trains on; ~10x faster). Open the result with
 ``lerobot-dataset-viz --repo-id local/activepose_tracking --root <root> --episode-index 0``.
 """
 
@@ -41,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-tries", type=int, default=40, help="per scenario, for the expert's failures")
     ap.add_argument("--teleop", choices=["expert", "keyboard"], default="expert")
+    ap.add_argument("--state-only", action="store_true", help="no wrist video (poses and actions only)")
     args = ap.parse_args(argv)
 
     import gymnasium as gym
@@ -52,7 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(scenarios) - set(SCENARIO_IDS)
     if unknown:
         ap.error(f"unknown scenarios {sorted(unknown)}; choose from {sorted(SCENARIO_IDS)}")
-    recorder = DemoRecorder(args.root, args.repo_id)
+    recorder = DemoRecorder(args.root, args.repo_id, image_size=None if args.state_only else (224, 224))
+    if args.state_only != (not recorder.with_images):
+        ap.error(f"{args.root} {'has' if recorder.with_images else 'has no'} wrist video; "
+                 f"{'drop' if args.state_only else 'add'} --state-only to append to it")
     # lerobot may install its own SIGINT/SIGTERM handlers (lerobot.utils.process) that only set
     # a flag; restore Python's so Ctrl-C raises KeyboardInterrupt here and the dataset is
     # finalised with every finished episode.
@@ -62,8 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     progress = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
     try:
         for sc in scenarios:
-            env = gym.make(SCENARIO_IDS[sc], object=args.object, obs_type="pixels_state")
-            done = progress.get(sc, {"saved": 0, "next_seed": args.seed * 1000})
+            env = gym.make(SCENARIO_IDS[sc], object=args.object,
+                           obs_type="pixels_state" if recorder.with_images else "state")
+            key = f"{args.object}/{sc}"
+            if key not in progress and args.object == "flange" and sc in progress:
+                progress[key] = progress.pop(sc)  # progress files before multi-part datasets: flange only
+            done = progress.get(key, {"saved": 0, "next_seed": args.seed * 1000})
             tries = 0
             while done["saved"] < args.episodes and tries < args.max_tries:
                 seed = done["next_seed"]
@@ -75,12 +87,12 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     out = recorder.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[sc])
                     out_saved = out.saved
-                    print(f"{sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
+                    print(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
                           f"({out.frames} frames)", flush=True)
                 tries += 1
                 done["next_seed"] = seed + 1
                 done["saved"] += int(out_saved)
-                progress[sc] = done
+                progress[key] = done
                 progress_file.write_text(json.dumps(progress, indent=1))
             env.close()
             if done["saved"] < args.episodes:

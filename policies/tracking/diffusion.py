@@ -134,8 +134,10 @@ class DiffusionTracker:
     def __init__(self, checkpoint: str | os.PathLike = DEFAULT_CHECKPOINT,
                  config: DiffusionTrackerConfig = DiffusionTrackerConfig(), seed: int | None = 0):
         import torch
-        from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-        from lerobot.policies.factory import make_pre_post_processors
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        from . import lerobot_policy  # noqa: F401  (registers the activepose_diffusion policy type)
 
         path = pathlib.Path(checkpoint)
         if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
@@ -144,7 +146,11 @@ class DiffusionTracker:
                 "train one with scripts/train_tracker.sh or use the shipped checkpoints/diffusion_tracker/pretrained_model")
         self.config = config
         self.checkpoint = path
-        self.policy = DiffusionPolicy.from_pretrained(path)
+        policy_type = PreTrainedConfig.from_pretrained(path).type
+        if policy_type not in ("activepose_diffusion", "diffusion"):
+            raise ValueError(f"{path} holds a {policy_type!r} policy; DiffusionTracker runs 'activepose_diffusion' "
+                             "(scripts/train_tracker.sh) or LeRobot's 'diffusion' checkpoints")
+        self.policy = get_policy_class(policy_type).from_pretrained(path)
         self.policy.to(config.device)
         self.policy.eval()
         pc = self.policy.config
@@ -186,10 +192,12 @@ class DiffusionTracker:
         batch = self.preprocessor(batch)
         with torch.no_grad():
             model = self.policy.diffusion
-            cond = model._prepare_global_conditioning(
-                {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]})
-            sample = model.conditional_sample(1, global_cond=cond, generator=self._generator)
-            future = sample[:, H - 1:H - 1 + K]
+            obs = {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]}
+            if hasattr(model, "sample_future"):  # activepose_diffusion: relative frames, inside the model
+                future = model.sample_future(obs, generator=self._generator)[:, :K]
+            else:  # LeRobot's diffusion: base-frame poses, normalised by the processors
+                cond = model._prepare_global_conditioning(obs)
+                future = model.conditional_sample(1, global_cond=cond, generator=self._generator)[:, H - 1:H - 1 + K]
             future = self.postprocessor(future)
         self.n_calls += 1
         return future[0].cpu().numpy().astype(np.float64)

@@ -1,0 +1,27 @@
+"""LeRobot policy plugin ``activepose_diffusion``: the paper's diffusion tracker as a policy type.
+
+``lerobot-train --policy.discover_packages_path=policies.tracking.lerobot_policy
+--policy.type=activepose_diffusion ...`` (see ``scripts/train_tracker.sh``) trains it with
+LeRobot's own loop; a checkpoint it writes loads with ``DiffusionTracker(path)``, or in
+``lerobot-eval`` (``policies.lerobot_env`` imports this package, so its
+``--env.discover_packages_path`` is enough).
+
+It is LeRobot's diffusion policy (the same U-Net, epsilon objective and DDIM sampler) with two
+changes, both inside the model so that training, ``select_action`` and our receding-horizon
+tracker see exactly the same thing:
+
+* **Translation-relative frames** (:class:`ActivePoseDiffusionConfig`): every position in the
+  observation history and in the action horizon is expressed relative to the *current* flange
+  position ``p_e^t`` (base-frame axes) and divided by ``translation_scale``; rotations stay
+  absolute R6D. The current flange position itself is kept, centred on ``workspace_center``,
+  so that the model still knows where in the arm's reach it is. The policy is thus invariant
+  to where on the table the part is carried -- a base-frame model has to see every region
+  of the workspace in the demonstrations (session 3: 0 % on the parts it was not shown).
+* **Execution as in Alg. 2**: ``select_action`` (and so ``lerobot-eval``) executes the *last*
+  ``executed_tail`` (``k_h``) poses of the ``K`` predicted ones, time-parameterised from the
+  current pose, instead of LeRobot's first ``n_action_steps``.
+"""
+
+from .configuration_activepose_diffusion import ActivePoseDiffusionConfig
+
+__all__ = ["ActivePoseDiffusionConfig"]

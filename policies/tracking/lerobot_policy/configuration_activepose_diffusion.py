@@ -1,0 +1,75 @@
+"""Config of the ``activepose_diffusion`` LeRobot policy type (see the package docstring)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+
+@PreTrainedConfig.register_subclass("activepose_diffusion")
+@dataclass
+class ActivePoseDiffusionConfig(DiffusionConfig):
+    """LeRobot's :class:`DiffusionConfig` with the tracker's frames and execution (paper defaults).
+
+    Attributes (beyond LeRobot's):
+        translation_scale: metres per unit of the model's position inputs and outputs. Positions
+            relative to the current flange stay within about +-0.5 m over a horizon (the expert
+            moves <= 3.5 cm per step), so 0.6 keeps the action horizon inside the diffusion
+            sampler's clip range [-1, 1].
+        workspace_center: where the current flange position is measured from (sensing-base
+            frame, metres; the middle of the demonstrations' flange positions).
+        executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
+            (must equal ``n_action_steps``, the length of LeRobot's action queue).
+
+    Normalisation: positions are scaled by the model itself (relative positions cannot use the
+    dataset's absolute min/max); R6D entries are in [-1, 1] and the validity flag in {0, 1}
+    already, so ``normalization_mapping`` defaults to IDENTITY for STATE, ENV and ACTION.
+    Defaults: ``H = n_obs_steps = 5``; ``horizon = 14 = (H - 1) + K`` with ``K = 10`` future
+    poses (LeRobot's horizon starts at the oldest observed frame; the one-level U-Net
+    ``down_dims=(128,)`` needs a horizon divisible by 2); ``k_h = 5``; DDIM, 10 inference steps
+    of 100 training steps; epsilon prediction (Eq. 5).
+    """
+
+    n_obs_steps: int = 5
+    horizon: int = 14
+    n_action_steps: int = 5
+    drop_n_last_frames: int = 5
+    down_dims: tuple[int, ...] = (128,)
+    diffusion_step_embed_dim: int = 64
+    noise_scheduler_type: str = "DDIM"
+    num_train_timesteps: int = 100
+    num_inference_steps: int | None = 10
+    prediction_type: str = "epsilon"
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+    translation_scale: float = 0.6
+    workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
+    executed_tail: int = 5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.translation_scale <= 0:
+            raise ValueError(f"translation_scale must be > 0 metres, got {self.translation_scale}")
+        if len(self.workspace_center) != 3:
+            raise ValueError(f"workspace_center must be (x, y, z) in metres, got {self.workspace_center}")
+        K = self.prediction_horizon
+        if K < 1:
+            raise ValueError(f"horizon {self.horizon} must exceed n_obs_steps - 1 = {self.n_obs_steps - 1}")
+        if not 1 <= self.executed_tail <= K:
+            raise ValueError(f"executed_tail (k_h) must be in [1, K={K}], got {self.executed_tail}")
+        if self.n_action_steps != self.executed_tail:
+            raise ValueError(f"n_action_steps ({self.n_action_steps}) must equal executed_tail k_h "
+                             f"({self.executed_tail}): select_action queues the k_h executed targets")
+
+    @property
+    def prediction_horizon(self) -> int:
+        """``K``: the future poses of a sampled horizon (``horizon - (n_obs_steps - 1)``)."""
+        return self.horizon - self.n_obs_steps + 1

@@ -1,0 +1,97 @@
+"""The ``activepose_diffusion`` LeRobot policy type: relative frames and Alg. 2 execution in select_action."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, vec9_to_pose
+from policies.tracking.diffusion import receding_horizon_targets
+from policies.tracking.lerobot_policy import ActivePoseDiffusionConfig
+
+lerobot_configs = pytest.importorskip("lerobot.configs.types")
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # noqa: E402
+from lerobot.policies.utils import populate_queues  # noqa: E402
+
+STATE, ENV, ACTION = "observation.state", "observation.environment_state", "action"
+
+
+def _policy(seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = ActivePoseDiffusionConfig(
+        input_features={STATE: PolicyFeature(FeatureType.STATE, (9,)), ENV: PolicyFeature(FeatureType.ENV, (10,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))}, device="cpu")
+    policy = get_policy_class("activepose_diffusion")(cfg)
+    return policy.eval()
+
+
+def _history(rng: np.random.Generator, offset=np.zeros(3), n: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+    """A flange moving along x watching a part 0.35 m below it; shifted by ``offset`` (metres)."""
+    R = axis_angle_to_matrix(rng.normal(size=3), 0.4)
+    ee = [pose_to_vec9(make_pose(R, np.array([0.3 + 0.02 * k, -0.2, 0.5]) + offset)) for k in range(n)]
+    obj = [np.r_[pose_to_vec9(make_pose(np.eye(3), np.array([0.35 + 0.02 * k, -0.25, 0.15]) + offset)), 1.0]
+           for k in range(n)]
+    return (torch.tensor(np.stack(ee), dtype=torch.float32)[None],
+            torch.tensor(np.stack(obj), dtype=torch.float32)[None])
+
+
+def test_model_frame_is_invariant_to_where_the_scene_is_except_the_current_flange_position():
+    policy = _policy()
+    rng = np.random.default_rng(0)
+    s0, e0 = _history(rng)
+    s1, e1 = _history(np.random.default_rng(0), offset=np.array([0.12, -0.05, 0.03]))
+    a0 = s0[:, -1:].repeat(1, 14, 1)
+    a1 = s1[:, -1:].repeat(1, 14, 1)
+    m0, ref0 = policy.diffusion.to_model_frame({STATE: s0, ENV: e0, ACTION: a0})
+    m1, ref1 = policy.diffusion.to_model_frame({STATE: s1, ENV: e1, ACTION: a1})
+    torch.testing.assert_close(m0[ENV], m1[ENV])
+    torch.testing.assert_close(m0[ACTION], m1[ACTION])
+    torch.testing.assert_close(m0[STATE][:, :-1], m1[STATE][:, :-1])
+    torch.testing.assert_close(m0[STATE][:, -1, 3:], m1[STATE][:, -1, 3:])  # rotation stays absolute
+    # ... while the current flange position, centred and scaled, tells where in the reach it is
+    scale = policy.config.translation_scale
+    torch.testing.assert_close((m1[STATE][:, -1, :3] - m0[STATE][:, -1, :3]) * scale,
+                               torch.tensor([[0.12, -0.05, 0.03]]))
+    assert torch.all(m0[ENV][..., :3].abs() <= 1.0) and torch.all(m0[STATE][..., :3].abs() <= 1.0)
+
+
+def test_sampled_future_is_in_the_base_frame_and_select_action_executes_its_tail():
+    policy = _policy()
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=None)
+    s, e = _history(np.random.default_rng(1))
+    noise = torch.randn(1, policy.config.horizon, 9, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        future = policy.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
+    assert future.shape == (1, 10, 9)
+    # The same denoising in the model frame, mapped back by hand: positions = ref + scale * sample.
+    rel, ref = policy.diffusion.to_model_frame({STATE: s, ENV: e})
+    with torch.no_grad():
+        cond = policy.diffusion._prepare_global_conditioning(rel)
+        raw = policy.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14]
+    torch.testing.assert_close(future[..., :3], raw[..., :3] * policy.config.translation_scale + ref[:, None])
+    torch.testing.assert_close(future[..., 3:], raw[..., 3:])
+
+    # select_action (lerobot-eval's path) queues Alg. 2's k_h targets: the last k_h of the K poses,
+    # time-parameterised from the current flange pose (the observation queue holds the 4 older frames).
+    policy.reset()
+    for k in range(5):
+        frame = pre({STATE: s[:, k], ENV: e[:, k]})
+        if k < 4:
+            policy._queues = populate_queues(policy._queues, {STATE: frame[STATE], ENV: frame[ENV]})
+    first = policy.select_action({STATE: frame[STATE], ENV: frame[ENV]}, noise=noise)
+    queued = [first[0].numpy()] + [a[0].numpy() for a in policy._queues[ACTION]]
+    expected = receding_horizon_targets(vec9_to_pose(s[0, -1].double().numpy()),
+                                        future[0].double().numpy(), policy.config.executed_tail)
+    np.testing.assert_allclose(np.stack(queued), expected, atol=1e-5)
+    np.testing.assert_allclose(expected[-1, :3], future[0, -1, :3].numpy(), atol=1e-5)  # ends on bTe^{t+K}
+
+
+def test_config_rejects_an_action_queue_that_is_not_the_executed_tail():
+    with pytest.raises(ValueError, match="n_action_steps"):
+        ActivePoseDiffusionConfig(n_action_steps=8, executed_tail=5)
+    with pytest.raises(ValueError, match="executed_tail"):
+        ActivePoseDiffusionConfig(n_action_steps=11, executed_tail=11)
+    with pytest.raises(ValueError, match="translation_scale"):
+        ActivePoseDiffusionConfig(translation_scale=0.0)
