@@ -236,11 +236,19 @@ def _pixel_pass_py(arr, ring, radial):  # pragma: no cover - compiled by numba b
                 if mg > 0.2:
                     hist[m, o + 2 * R1 + r] += 1.0
                 if mg > 0.0:
+                    # orientations mod pi by adding pi (a float % is several times slower
+                    # than the arctan2 here; ang in [-pi, pi], ang - radial in [-2 pi, 2 pi])
                     ang = np.arctan2(gy, gx)
-                    u = (ang % np.pi) / np.pi
-                    hist[m, 1 + R1 * 6 + min(int(u * 18), 17)] += mg
-                    rel = ((ang - radial[i, j]) % np.pi) / np.pi
-                    hist[m, 1 + r * 6 + min(int(rel * 6), 5)] += mg
+                    a = ang + np.pi if ang < 0.0 else ang
+                    if a >= np.pi:
+                        a -= np.pi
+                    hist[m, 1 + R1 * 6 + min(int(a * (18.0 / np.pi)), 17)] += mg
+                    rel = ang - radial[i, j]
+                    while rel < 0.0:
+                        rel += np.pi
+                    while rel >= np.pi:
+                        rel -= np.pi
+                    hist[m, 1 + r * 6 + min(int(rel * (6.0 / np.pi)), 5)] += mg
     return g, mag, hist
 
 
