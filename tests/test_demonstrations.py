@@ -106,3 +106,28 @@ def test_recorder_refuses_a_foreign_folder(tmp_path):
     (tmp_path / "x" / "notes.txt").write_text("mine")
     with pytest.raises(FileExistsError, match="not a LeRobot dataset"):
         DemoRecorder(tmp_path / "x")
+
+
+def test_record_command_builds_a_state_only_multi_part_dataset(tmp_path):
+    """``policies.teleop.record --state-only`` for two parts into one root: one dataset, progress
+    kept per (part, scenario), so a rerun appends nothing; a video flag mismatch is refused."""
+    import json
+
+    from policies.teleop import record
+
+    root = tmp_path / "multi"
+    for obj, seed in (("flange", 0), ("peg", 3)):
+        assert record.main(["--root", str(root), "--repo-id", "local/multi", "--scenarios", "linear",
+                            "--episodes", "1", "--object", obj, "--seed", str(seed), "--state-only"]) == 0
+    progress = json.loads((tmp_path / "multi.progress.json").read_text())
+    assert set(progress) == {"flange/linear", "peg/linear"}
+    assert all(v["saved"] == 1 for v in progress.values())
+    assert progress["peg/linear"]["next_seed"] > 3000  # the part's own seed range
+    ds = LeRobotDataset("local/multi", root=root)
+    assert ds.num_episodes == 2 and "observation.images.wrist" not in ds.features
+    # resuming: both parts are complete, nothing is appended
+    assert record.main(["--root", str(root), "--repo-id", "local/multi", "--scenarios", "linear",
+                        "--episodes", "1", "--object", "peg", "--seed", "3", "--state-only"]) == 0
+    assert LeRobotDataset("local/multi", root=root).num_episodes == 2
+    with pytest.raises(SystemExit):  # argparse error: this root has no video to append to
+        record.main(["--root", str(root), "--repo-id", "local/multi", "--scenarios", "linear", "--object", "peg"])
