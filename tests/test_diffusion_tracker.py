@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import subprocess
@@ -118,6 +119,15 @@ def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(t
         obs, *_ = env.step(a)
     assert tracker.n_calls == 2  # one model call per k_h = 5 steps
     assert tracker.last_horizon.shape == (10, 9)
+    # ... and LeRobot's evaluator runs it on our env (the README's lerobot-eval command)
+    res = subprocess.run([str(REPO / ".venv" / "bin" / "lerobot-eval"), "--env.discover_packages_path=policies.lerobot_env",
+                          "--env.type=activepose", "--env.task=TrackLinear-v0", f"--policy.path={ckpt}",
+                          "--policy.device=cpu", "--eval.n_episodes=1", "--eval.batch_size=1",
+                          f"--output_dir={tmp_path / 'eval'}"], cwd=REPO, env=envvars,
+                         capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    metrics = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert metrics["overall"]["n_episodes"] == 1
 
 
 _NO_CKPT = pytest.mark.skipif(not (DEFAULT_CHECKPOINT / "model.safetensors").is_file(), reason="no shipped checkpoint")
@@ -140,9 +150,10 @@ def test_shipped_checkpoint_loads_and_acts_within_the_size_budget():
 
 
 @_NO_CKPT
-@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 20 epochs on CPU (paper: 2,000) and "
-                   "loses the part within tens of steps; see benchmarks/results/tracking.md. Remove this marker "
-                   "when a better-trained checkpoint ships (strict: an unexpected pass fails).")
+@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 9.4 epochs on CPU (paper: 2,000) and "
+                   "loses the part on this held-out motion after 36 steps (13.8 % SR on the linear scenario); see "
+                   "benchmarks/results/tracking.md. Remove this marker when a better-trained checkpoint ships "
+                   "(strict: an unexpected pass fails).")
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
     from policies.tracking.demo import run_tracking_demo
 

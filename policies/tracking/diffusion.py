@@ -1,7 +1,9 @@
 """The diffusion-policy camera tracker (paper Sec. IV-B, Alg. 2) around LeRobot's diffusion model.
 
 Training is LeRobot's own (``scripts/train_tracker.sh`` runs ``lerobot-train --policy.type=
-diffusion``); this module only changes how the trained model is *executed*:
+activepose_diffusion``, the plugin in :mod:`policies.tracking.lerobot_policy`: LeRobot's diffusion
+model with every position relative to the current flange); this module executes a trained model
+(that plugin's, or a stock LeRobot ``diffusion`` checkpoint in base-frame poses):
 
 * Observation ``O_t``: the last ``H`` frames of ``observation.state`` (``bTe``, the sensing flange
   in the base frame) and ``observation.environment_state`` (``bTo`` from the tracker plus its
