@@ -1,7 +1,8 @@
 """Ambiguity-assessor benchmark: how well p_amb predicts the estimator's ambiguity.
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
-                                   [--train-views N] [--env-views N] [--no-ablations] [--reuse] [--latency-only]
+                                   [--train-views N] [--env-views N] [--noise-draws R] [--no-ablations] [--reuse]
+                                   [--latency-only]
 
 Per part (default: the four library parts and two unseen CAD parts written as STLs in
 millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
@@ -20,6 +21,18 @@ The ``env`` columns repeat AUROC and ECE on ``--env-views`` crops of the real wr
 the whole workcell rendered, the images the NBV agent's assessor actually judges, labelled the
 same way from the estimator's estimate on that observation (wrong: > 5 mm or > 5 deg from the
 true pose, the env's success rule).
+**Sensor-noise ceiling** (``--noise-draws R``, default 3): every held-out view is estimated
+again on R fresh draws of the D435 depth noise (:meth:`ViewSampler.redraw_noise`: the same
+pose, the identical RGB crop, only the depth noise differs).  An image-only model sees the
+same crop for every draw, so it cannot predict which way a noise draw tips the estimate;
+the columns say how much of the label is noise: the fraction of draws whose entropy label
+differs from the first draw's ("label flips"), the AUROC that the estimator's *own* entropy
+from an independent draw reaches against the first draw's labels ("ceiling" columns: what
+the estimator itself achieves on the same task with a different noise sample), and the
+assessor's AUROC against noise-averaged labels (mean H over the 1 + R draws >= threshold;
+wrong in at least half of the draws) and against the estimator's labels on the view's
+noise-free depth (one more estimate per view).  95% intervals of the single-draw AUROCs are
+percentile bootstraps over views (2,000 resamples, seed 0).
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
 VLM variants' analogues).  Writes ``ambiguity.md/.csv`` and ``ambiguity_reliability.png``.
@@ -123,6 +136,90 @@ def draw_reliability(panels: list[tuple[str, list[tuple[float, float, int]], flo
     img.save(path)
 
 
+def noise_redraws(part, estimator, views, draws: int, seed: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Entropy and top-1-wrong of ``estimator`` on ``draws`` fresh depth-noise draws of each of
+    ``views`` ([(SyntheticView, hypotheses)]) -> (H, wrong) of shape (len(views), draws), and on
+    the noise-free depth of each view -> (H, wrong) of shape (len(views),); NaN where an estimate
+    is invalid.  Nothing is computed (all NaN) for ``draws <= 0``."""
+    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
+    from activepose_envs.geometry import pose_error
+    from activepose_envs.perception.views import ViewSampler
+
+    n = len(views)
+    H, W = np.full((n, max(draws, 0)), np.nan), np.full((n, max(draws, 0)), np.nan)
+    Hc, Wc = np.full(n, np.nan), np.full(n, np.nan)
+    if draws <= 0 or not views:
+        return H, W, Hc, Wc
+
+    def label(h, v) -> tuple[float, float]:
+        if not h.valid:
+            return np.nan, np.nan
+        dt, dr = pose_error(h.best, v.T_cam_obj)
+        return float(h.entropy), float(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
+
+    rng = np.random.default_rng(seed)
+    K = views[0][0].obs.intrinsics
+    with ViewSampler(part, intrinsics=K) as vs, ViewSampler(part, intrinsics=K, noise=None) as clean:
+        for i, (v, _) in enumerate(views):
+            for r in range(draws):
+                H[i, r], W[i, r] = label(estimator.estimate(vs.redraw_noise(v, rng).obs), v)
+            Hc[i], Wc[i] = label(estimator.estimate(clean.render(v.T_cam_obj, v.T_cam_table).obs), v)
+    return H, W, Hc, Wc
+
+
+def bootstrap_auroc(score: np.ndarray, label: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile 95% interval of ``auroc(score[label], score[~label])`` over views resampled with
+    replacement (resamples with an empty class are skipped); NaN when a class is empty."""
+    score, label = np.asarray(score, float), np.asarray(label, bool)
+    if label.all() or not label.any():
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    vals = []
+    for _ in range(n):
+        idx = rng.integers(0, len(score), len(score))
+        s, y = score[idx], label[idx]
+        if y.any() and not y.all():
+            vals.append(auroc(s[y], s[~y]))
+    lo, hi = np.percentile(vals, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray, Wr: np.ndarray,
+                  Hc: np.ndarray, Wc: np.ndarray, threshold: float) -> dict[str, float]:
+    """The sensor-noise columns (module docstring) from the assessor's ``p``, the first draw's
+    entropy/wrong ``H0``/``W0``, the redraws ``Hr``/``Wr`` (views x draws) and the noise-free
+    estimates ``Hc``/``Wc`` (NaN = no valid estimate)."""
+    nan = float("nan")
+    if Hr.shape[1] == 0:
+        return {"flips": nan, "ceil_ent": nan, "ceil_wrong": nan, "auroc_ent_avg": nan, "auroc_wrong_rate": nan,
+                "auroc_ent_clean": nan, "auroc_wrong_clean": nan}
+    y0, w0 = H0 >= threshold, np.asarray(W0, bool)
+    flips, ce, cw = [], [], []
+    for r in range(Hr.shape[1]):
+        ok = ~np.isnan(Hr[:, r])
+        if not ok.any():
+            continue
+        h = Hr[ok, r]
+        flips.append(np.mean((h >= threshold) != y0[ok]))
+        ce.append(auroc(h[y0[ok]], h[~y0[ok]]))
+        cw.append(auroc(h[w0[ok]], h[~w0[ok]]))
+    if not flips:
+        return {k: nan for k in ("flips", "ceil_ent", "ceil_wrong", "auroc_ent_avg", "auroc_wrong_rate",
+                                 "auroc_ent_clean", "auroc_wrong_clean")}
+    Hall = np.column_stack([H0, Hr])
+    Wall = np.column_stack([np.asarray(W0, float), Wr])
+    y_avg = np.nanmean(Hall, axis=1) >= threshold
+    w_rate = np.nanmean(Wall, axis=1) >= 0.5
+    ok = ~np.isnan(Hc)
+    yc, wc, pc = Hc[ok] >= threshold, Wc[ok] > 0.5, p[ok]
+    ce_ok, cw_ok = [c for c in ce if not np.isnan(c)], [c for c in cw if not np.isnan(c)]
+    return {"flips": float(np.mean(flips)), "ceil_ent": float(np.mean(ce_ok)) if ce_ok else nan,
+            "ceil_wrong": float(np.mean(cw_ok)) if cw_ok else nan,
+            "auroc_ent_avg": auroc(p[y_avg], p[~y_avg]), "auroc_wrong_rate": auroc(p[w_rate], p[~w_rate]),
+            "auroc_ent_clean": auroc(pc[yc], pc[~yc]), "auroc_wrong_clean": auroc(pc[wc], pc[~wc])}
+
+
 def env_view_metrics(part, estimator, model, n: int, label_threshold: float, seed0: int = 5000) -> dict[str, float]:
     """AUROC (entropy label, estimator wrong) and ECE of ``model`` on ``n`` real wrist-camera
     crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
@@ -173,6 +270,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--env-views", type=int, default=40,
                     help="real wrist-camera crops per part from Estimation-v0 (0: skip the env columns)")
+    ap.add_argument("--noise-draws", type=int, default=3,
+                    help="extra depth-noise draws per held-out view for the sensor-noise ceiling (0: skip)")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
     ap.add_argument("--latency-only", action="store_true",
@@ -231,6 +330,9 @@ def main(argv: list[str] | None = None) -> None:
         wrong = np.array([(lambda e: e[0] > SUCCESS_TRANS_TOL or e[1] > SUCCESS_ROT_TOL_DEG)(pose_error(h.best, v.T_cam_obj))
                           for v, h in views])
         ece, bins = reliability(p, y.astype(float))
+        Hr, Wr, Hc, Wc = noise_redraws(part, est, views, args.noise_draws, 3000 + args.seed + i)
+        nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
+        ci_ent, ci_wrong = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
         lat = []
         for r in range(30):
             b = crops[np.arange(12) % len(crops) if r == 0 else np.random.default_rng(r).integers(0, len(crops), 12)]
@@ -255,6 +357,9 @@ def main(argv: list[str] | None = None) -> None:
             row.insert(7, auroc(p[~fv], p[fv]))
         else:
             row.insert(7, float("nan"))
+        row[6:6] = [f"{ci_ent[0]:.2f}-{ci_ent[1]:.2f}", f"{ci_wrong[0]:.2f}-{ci_wrong[1]:.2f}", nc["flips"],
+                    nc["ceil_ent"], nc["ceil_wrong"], nc["auroc_ent_avg"], nc["auroc_wrong_rate"],
+                    nc["auroc_ent_clean"], nc["auroc_wrong_clean"]]
         if args.env_views > 0:
             ev = env_view_metrics(part, est, model, args.env_views, cfg.label_threshold)
             row += [ev["n"], ev["n_amb"], ev["n_wrong"], ev["auroc_ent"], ev["auroc_wrong"], ev["ece"]]
@@ -264,6 +369,9 @@ def main(argv: list[str] | None = None) -> None:
         print(" | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row), flush=True)
         # the table after every part, so an interrupted run still leaves its finished rows
         header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
+                  "95% CI entropy", "95% CI wrong", "label flips (noise redraw)", "ceiling entropy (H, other draw)",
+                  "ceiling wrong (H, other draw)", "AUROC entropy (noise-avg label)", "AUROC wrong (rate >= 0.5)",
+                  "AUROC entropy (noise-free label)", "AUROC wrong (noise-free)",
                   "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
                   "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
                   "load avg (train)", "train crops"]
@@ -286,7 +394,14 @@ def main(argv: list[str] | None = None) -> None:
             "views reused from their cache when present, see the column), measured in this run unless --reuse; "
             "'load avg' is the 1-minute load average of this 2-core machine during training (other engineers' jobs: "
             "above 2 the wall-clock times are inflated). Reliability diagram: ambiguity_reliability.png. NaN = a class "
-            "is empty (no positives), so the AUROC is undefined.",
+            "is empty (no positives), so the AUROC is undefined. "
+            f"Sensor-noise columns ({args.noise_draws} extra depth-noise draws per view, seed 3000 + {args.seed} + i): "
+            "label flips = fraction of redraws whose entropy label differs from the first draw's; ceiling = AUROC of "
+            "the estimator's own H from an independent draw against the first draw's labels (what the estimator "
+            "itself reaches with another noise sample; the crop an image model sees is identical in every draw); "
+            "noise-avg label = mean H over all draws >= threshold; wrong rate = wrong in >= half the draws; "
+            "noise-free label = the estimator's H (and top-1 error) on the same view's depth without noise. "
+            "95% CI: percentile bootstrap over views (2,000 resamples).",
             "",
             f"Embedded model (per part, self-supervised): n_views={cfg.n_views}, label_threshold="
             f"{cfg.label_threshold}, label_softness={cfg.label_softness}, error_label={cfg.error_label} "

@@ -121,3 +121,28 @@ def test_judgement_does_not_depend_on_a_quarter_turn_of_the_camera(trained, labe
 def test_bad_config_raises(kwargs):
     with pytest.raises(ValueError):
         EmbeddedConfig(**kwargs)
+
+
+def test_benchmark_noise_ceiling_columns():
+    """benchmarks.ambiguity's sensor-noise columns: redraws identical to the first draw mean no label
+    flips and a perfect ceiling; redraws that flip half the labels halve the agreement; the
+    bootstrap interval brackets the AUROC."""
+    from benchmarks.ambiguity import auroc, bootstrap_auroc, noise_columns
+
+    rng = np.random.default_rng(0)
+    H0 = np.r_[rng.uniform(0.0, 0.1, 20), rng.uniform(0.3, 0.6, 20)]
+    W0 = np.r_[np.zeros(25), np.ones(15)]
+    p = H0 + rng.normal(0, 0.1, 40)
+    same = noise_columns(p, H0, W0, np.column_stack([H0, H0]), np.column_stack([W0, W0]), H0, W0, 0.15)
+    assert same["flips"] == 0.0 and same["ceil_ent"] == 1.0
+    assert same["auroc_ent_avg"] == pytest.approx(auroc(p[H0 >= 0.15], p[H0 < 0.15]))
+    assert same["auroc_ent_clean"] == same["auroc_ent_avg"]
+    flipped = H0.copy()
+    flipped[::2] = 0.45 - flipped[::2]  # every other view's label flips in the redraw
+    half = noise_columns(p, H0, W0, flipped[:, None], W0[:, None], flipped, W0, 0.15)
+    assert half["flips"] == pytest.approx(0.5) and half["ceil_ent"] < 0.75
+    nan_draw = noise_columns(p, H0, W0, np.full((40, 1), np.nan), np.full((40, 1), np.nan), H0, W0, 0.15)
+    assert np.isnan(nan_draw["ceil_ent"])  # no valid redraw: undefined, not 0 or 1
+    lo, hi = bootstrap_auroc(p, H0 >= 0.15)
+    assert lo <= auroc(p[H0 >= 0.15], p[H0 < 0.15]) <= hi and hi - lo < 0.3
+    assert np.isnan(bootstrap_auroc(p, np.zeros(40, bool))[0])

@@ -161,6 +161,27 @@ def _moved(T: np.ndarray, dt=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0), deg=0.0) -> 
     return out
 
 
+def test_redraw_noise_changes_only_the_depth_noise(flange):
+    """The benchmark's sensor-noise ceiling re-estimates a view on fresh depth-noise draws: the
+    colour image, mask and pose must be identical, the depth noise different, the geometry the same."""
+    rng = np.random.default_rng(11)
+    with ViewSampler(flange) as vs:
+        view = vs.sample(rng)
+        again = vs.redraw_noise(view, np.random.default_rng(12))
+    assert view.T_cam_table is not None
+    np.testing.assert_array_equal(again.T_cam_obj, view.T_cam_obj)
+    np.testing.assert_array_equal(again.obs.rgb, view.obs.rgb)
+    np.testing.assert_array_equal(again.obs.mask, view.obs.mask)
+    both = view.obs.mask & (view.obs.depth > 0) & (again.obs.depth > 0)
+    diff = again.obs.depth[both] - view.obs.depth[both]
+    assert np.mean(np.abs(diff) > 1e-6) > 0.3  # a different noise draw ...
+    assert abs(float(np.median(diff))) < 0.002  # ... of the same surface
+    assert again.stable_index == view.stable_index and again.standoff == view.standoff
+    with ViewSampler(flange, noise=None) as clean:
+        with pytest.raises(ValueError, match="noise"):
+            clean.redraw_noise(view, rng)
+
+
 def test_track_is_valid_after_a_small_motion(flange_estimator, flange_views):
     view = flange_views[0]
     previous = _moved(view.T_cam_obj, dt=(0.006, -0.004, 0.005), axis=(0.3, 1.0, 0.2), deg=4.0)

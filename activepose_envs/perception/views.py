@@ -47,6 +47,8 @@ class SyntheticView:
             frame (world axes with the yaw removed), for hemisphere plots.
         stable_index: which stable pose the part rests in.
         standoff: camera distance to the part's centre (m).
+        T_cam_table: the table-top frame in the camera frame (``None``: rendered without a
+            table), kept so that :meth:`ViewSampler.redraw_noise` can render the same view again.
     """
 
     obs: Observation
@@ -57,6 +59,7 @@ class SyntheticView:
     view_dir_rest: NDArray[np.float64]
     stable_index: int
     standoff: float
+    T_cam_table: NDArray[np.float64] | None = None
 
 
 class ViewSampler:
@@ -132,10 +135,27 @@ class ViewSampler:
         view.standoff = float(standoff)
         return view
 
+    def redraw_noise(self, view: SyntheticView, rng: np.random.Generator) -> SyntheticView:
+        """The same view (pose, table, camera) with a fresh draw of the depth noise.
+
+        Colour, mask and the noise-free geometry are identical to ``view``'s; only the D435
+        depth noise differs.  Used to measure how much an estimate (and its entropy) depends
+        on the sensor-noise realisation rather than on what the view shows.  Raises
+        ``ValueError`` for a sampler without a noise model (every draw would be identical).
+        """
+        if self.noise is None:
+            raise ValueError("redraw_noise needs a sampler with a depth-noise model (noise=None was given)")
+        out = self.render(view.T_cam_obj, view.T_cam_table, rng)
+        out.view_dir_rest = view.view_dir_rest.copy()
+        out.stable_index = view.stable_index
+        out.standoff = view.standoff
+        return out
+
     def render(self, T_cam_obj: NDArray, T_cam_table: NDArray | None, rng: np.random.Generator | None = None
                ) -> SyntheticView:
         """Render the part at ``T_cam_obj`` on the table ``T_cam_table`` (z-up table-top frame)."""
         K = self.intrinsics
+        table_given = T_cam_table is not None
         if T_cam_table is None:
             T_cam_table = make_pose(translation=[0.0, 0.0, 1e3])  # far below: effectively no table
         frame, mask = self._scene.render(T_cam_obj, K, T_cam_table=T_cam_table, rgb=True)
@@ -154,7 +174,8 @@ class ViewSampler:
             feature_visible = bool(feature_px >= max(FEATURE_MIN_FRACTION * mask.sum(), FEATURE_MIN_PIXELS))
         obs = Observation(frame.rgb, depth, mask, K)
         return SyntheticView(obs, np.asarray(T_cam_obj, dtype=float), feature_visible, feature_px,
-                             int(mask.sum()), np.zeros(3), -1, float(np.linalg.norm(T_cam_obj[:3, 3])))
+                             int(mask.sum()), np.zeros(3), -1, float(np.linalg.norm(T_cam_obj[:3, 3])),
+                             np.asarray(T_cam_table, dtype=float).copy() if table_given else None)
 
 
 __all__ = ["FEATURE_DEPTH_TOL", "FEATURE_MIN_FRACTION", "FEATURE_MIN_PIXELS", "SyntheticView", "ViewSampler"]
