@@ -85,7 +85,7 @@ def run_one(job: dict) -> dict:
     t0 = time.perf_counter()
     rec = run_episode(env, agent, camera_policy, seed=job["seed"])
     rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera, version=RESULTS_VERSION,
-               agent=type(agent).__name__, wall_s=time.perf_counter() - t0)
+               agent=type(agent).__name__, wall_s=time.perf_counter() - t0, checkpoint_tag=job.get("checkpoint_tag", ""))
     ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
     if ckpt is not None:  # which diffusion checkpoint (path + content hash)
         from policies.tracking.diffusion import checkpoint_digest
@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> None:
 
     tag = {m: (_checkpoint_tag(args.checkpoint) if camera_of(m) == "diffusion" else "") for m in methods}
     jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{RESULTS_VERSION}",
-             "method": m, "seed": s, "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera}
+             "method": m, "seed": s, "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera,
+             "checkpoint_tag": tag[m]}
             for m in methods for s in range(args.seed, args.seed + args.trials)]
     from .common import load_done
 
@@ -163,12 +164,22 @@ def main(argv: list[str] | None = None) -> None:
     run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
-    diffusion_tag = _checkpoint_tag(args.checkpoint)
+    # the checkpoint is hashed only when a diffusion-tracked trial is looked at
+    known = [t for t in tag.values() if t]
+    tags: dict[str, str] = {"diffusion": known[0]} if known else {}
+
+    def diffusion_tag() -> str:
+        if "diffusion" not in tags:
+            tags["diffusion"] = _checkpoint_tag(args.checkpoint)
+        return tags["diffusion"]
+
+    def trial_tag(r: dict) -> str:  # records written before the tag had its own field keep it in the key
+        return r["checkpoint_tag"] if "checkpoint_tag" in r else r["key"].split("|")[3]
 
     def current(r: dict) -> bool:  # this version, these methods and seeds; diffusion trials of this checkpoint
         return (r.get("version", 1) == RESULTS_VERSION and r["method"] in methods
                 and args.seed <= r["seed"] < args.seed + args.trials
-                and (r.get("camera") != "diffusion" or r["key"].split("|")[3] == diffusion_tag))
+                and (r.get("camera") != "diffusion" or trial_tag(r) == diffusion_tag()))
 
     results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)

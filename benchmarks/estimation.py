@@ -62,10 +62,12 @@ ASSESSOR_VARIANTS = {**EMBEDDED_VARIANTS, **VLM_VARIANTS}
 
 
 class MemoEstimator:
-    """A pose estimator that remembers its answers for identical images (one trial's worth)."""
+    """A pose estimator that remembers its answers for identical images (one trial's worth).
+    Its answers are the wrapped estimator's, so it shares that estimator's caches (``behaves_as``)."""
 
     def __init__(self, estimator):
         self.estimator = estimator
+        self.behaves_as = estimator
         self.config = getattr(estimator, "config", None)
         self._memo: dict[bytes, Any] = {}
         self.hits = self.misses = 0

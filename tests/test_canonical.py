@@ -108,3 +108,21 @@ def test_high_entropy_placement_starts_at_an_ambiguous_reachable_view(cache):
     obs2, info2 = env.reset(seed=3)
     np.testing.assert_array_equal(obs["camera_pose"], obs2["camera_pose"])
     np.testing.assert_array_equal(info["privileged"]["T_base_obj"], info2["privileged"]["T_base_obj"])
+
+
+def test_a_delegating_wrapper_shares_the_estimators_cache_key(flange_est):
+    """A memo/timing wrapper that declares ``behaves_as`` keys caches like the estimator it wraps
+    (no recomputation of canonical views or assessors); one that does not is a different estimator."""
+    from activepose_envs.perception.canonical import estimator_digest
+    from benchmarks.estimation import MemoEstimator
+
+    _, est = flange_est
+    assert estimator_digest(MemoEstimator(est)) == estimator_digest(est) == estimator_digest(None)
+
+    class Opaque:
+        def __init__(self, inner):
+            self.inner, self.config = inner, inner.config
+
+    assert estimator_digest(Opaque(est)) != estimator_digest(est)
+    other = RenderCompareEstimator(flange_est[0], dataclasses.replace(est.config, temperature=0.01))
+    assert estimator_digest(MemoEstimator(other)) != estimator_digest(est)

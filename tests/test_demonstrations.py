@@ -46,6 +46,11 @@ def test_recorded_dataset_round_trips(env, tmp_path):
     obs, _ = env.reset(seed=0)
     np.testing.assert_allclose(ds[0]["observation.state"].numpy(), obs["agent_pos"], atol=1e-5)
     assert (root / "meta" / "info.json").is_file() and any((root / "videos").rglob("*.mp4"))
+    # appending frames of another size (or none) is refused before the dataset is opened
+    with pytest.raises(ValueError, match="224x224"):
+        DemoRecorder(root, image_size=(128, 96))
+    with pytest.raises(ValueError, match="has wrist video"):
+        DemoRecorder(root, image_size=None)
 
 
 def test_interrupted_recording_keeps_finished_episodes_and_resumes(env, tmp_path):
@@ -131,3 +136,7 @@ def test_record_command_builds_a_state_only_multi_part_dataset(tmp_path):
     assert LeRobotDataset("local/multi", root=root).num_episodes == 2
     with pytest.raises(SystemExit):  # argparse error: this root has no video to append to
         record.main(["--root", str(root), "--repo-id", "local/multi", "--scenarios", "linear", "--object", "peg"])
+    # the library refuses the same mismatch (not only the command), before opening the dataset
+    with pytest.raises(ValueError, match="has no wrist video"):
+        DemoRecorder(root, "local/multi", image_size=(224, 224))
+    assert DemoRecorder(root, "local/multi", image_size=None).num_episodes == 2

@@ -136,9 +136,16 @@ def cache_key(part: Part, config: CanonicalConfig, estimator_digest: str) -> str
 
 def estimator_digest(estimator: PoseEstimator | None) -> str:
     """Content key of an estimator's behaviour: its type and config (``threads`` excluded: it
-    does not change the result). ``None`` = the default :class:`RenderCompareEstimator`."""
+    does not change the result). ``None`` = the default :class:`RenderCompareEstimator`.
+
+    A wrapper that returns exactly what the estimator it delegates to returns (a memo, a timer)
+    exposes that estimator as ``behaves_as`` and gets its digest, so caches keyed by the
+    estimator's behaviour are shared instead of recomputed."""
     import dataclasses
 
+    seen = 0
+    while estimator is not None and getattr(estimator, "behaves_as", None) is not None and seen < 16:
+        estimator, seen = estimator.behaves_as, seen + 1
     if estimator is None:
         from .estimator import EstimatorConfig, RenderCompareEstimator
 

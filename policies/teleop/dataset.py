@@ -52,11 +52,38 @@ class EpisodeOutcome:
     seed: int
 
 
+def _check_resumable(info_file: pathlib.Path, image_size: tuple[int, int] | None) -> None:
+    """Refuse to append to an existing dataset whose wrist-video feature does not match
+    ``image_size`` (``None`` = state-only): LeRobot would otherwise fail mid-episode or
+    silently record frames of another size."""
+    import json
+
+    try:
+        feats = json.loads(info_file.read_text()).get("features", {})
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{info_file} is not a readable LeRobot info.json ({e}); choose another root") from e
+    root = info_file.parent.parent
+    video = feats.get("observation.images.wrist")
+    if image_size is None and video is not None:
+        raise ValueError(f"{root} has wrist video; record into it with images (drop --state-only / "
+                         "image_size=None) or choose another root")
+    if image_size is not None and video is None:
+        raise ValueError(f"{root} has no wrist video; record into it state-only (--state-only / "
+                         "image_size=None) or choose another root")
+    if image_size is not None:
+        hw = tuple(int(x) for x in video.get("shape", ())[:2])
+        if hw and hw != (image_size[1], image_size[0]):
+            raise ValueError(f"{root} stores {hw[1]}x{hw[0]} (width x height) wrist frames, not "
+                             f"{image_size[0]}x{image_size[1]}; record with its image size or choose another root")
+
+
 class DemoRecorder:
     """Append tracking episodes to a LeRobotDataset at ``root`` (created or resumed).
 
     ``image_size=None`` records a state-only dataset (no wrist video; the env may then use
-    ``obs_type="state"``), e.g. for quick training runs.
+    ``obs_type="state"``), e.g. for quick training runs.  Resuming a dataset whose wrist video
+    (present or not, and its frame size) does not match ``image_size`` raises ``ValueError``
+    before the dataset is opened.
     """
 
     def __init__(self, root: str | os.PathLike, repo_id: str = "local/activepose_tracking", fps: int = 10,
@@ -66,7 +93,9 @@ class DemoRecorder:
         self.root = pathlib.Path(root)
         self.repo_id = repo_id
         self.with_images = image_size is not None
-        if (self.root / "meta" / "info.json").is_file():
+        info_file = self.root / "meta" / "info.json"
+        if info_file.is_file():
+            _check_resumable(info_file, image_size)
             self.dataset = LeRobotDataset.resume(repo_id, root=self.root)
         else:
             if self.root.exists() and any(self.root.iterdir()):

@@ -57,13 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(scenarios) - set(SCENARIO_IDS)
     if unknown:
         ap.error(f"unknown scenarios {sorted(unknown)}; choose from {sorted(SCENARIO_IDS)}")
-    info_file = args.root / "meta" / "info.json"
-    if info_file.is_file():
-        has_video = "observation.images.wrist" in json.loads(info_file.read_text()).get("features", {})
-        if args.state_only == has_video:
-            ap.error(f"{args.root} {'has' if has_video else 'has no'} wrist video; "
-                     f"{'drop' if args.state_only else 'add'} --state-only to append to it")
-    recorder = DemoRecorder(args.root, args.repo_id, image_size=None if args.state_only else (224, 224))
+    try:
+        recorder = DemoRecorder(args.root, args.repo_id, image_size=None if args.state_only else (224, 224))
+    except (ValueError, FileExistsError) as e:
+        ap.error(str(e))
     # lerobot may install its own SIGINT/SIGTERM handlers (lerobot.utils.process) that only set
     # a flag; restore Python's so Ctrl-C raises KeyboardInterrupt here and the dataset is
     # finalised with every finished episode.
