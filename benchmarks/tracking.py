@@ -56,11 +56,14 @@ def make_policy(method: str, env, job: dict | None = None):
 
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
 
+        from policies.tracking.diffusion import DiffusionTrackerConfig
+
         ckpt = str((job or {}).get("checkpoint") or DEFAULT_CHECKPOINT)
-        if ckpt not in _TRACKERS:
+        n = int((job or {}).get("tracker_samples", 1))
+        if (ckpt, n) not in _TRACKERS:
             torch.set_num_threads(1)  # one thread per worker process
-            _TRACKERS[ckpt] = DiffusionTracker(ckpt)
-        tracker = _TRACKERS[ckpt]
+            _TRACKERS[(ckpt, n)] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n))
+        tracker = _TRACKERS[(ckpt, n)]
         tracker.seed((job or {}).get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
     raise ValueError(f"unknown method {method!r}; choose from {sorted(METHOD_LABELS)}")
@@ -92,16 +95,17 @@ def run_one(job: dict) -> dict:
     return out
 
 
-def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2) -> dict:
-    """Inference latency (ms) of one diffusion-policy call (denoise one horizon), ``threads`` torch threads."""
+def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 1) -> dict:
+    """Inference latency (ms) of one diffusion-policy call (denoise ``samples`` horizons in one
+    batch), ``threads`` torch threads."""
     import torch
 
-    from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
+    from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig
 
     from .common import time_calls
 
     torch.set_num_threads(threads)
-    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT)
+    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT, DiffusionTrackerConfig(n_samples=samples))
     rng = np.random.default_rng(0)
     s = rng.normal(size=(5, 9)).astype(np.float32)
     e = rng.normal(size=(5, 10)).astype(np.float32)
@@ -154,6 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
+    ap.add_argument("--tracker-samples", type=int, default=1,
+                    help="diffusion horizons averaged per call (DiffusionTrackerConfig.n_samples; 1 = the paper's)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -172,9 +178,15 @@ def main(argv: list[str] | None = None) -> None:
             ckpt_tag = "|" + checkpoint_digest(args.checkpoint)
         except FileNotFoundError as e:
             ap.error(str(e))
+        if args.tracker_samples < 1:
+            ap.error("--tracker-samples must be >= 1")
+        if args.tracker_samples != 1:  # a different tracker: its own trials
+            ckpt_tag += f"|n{args.tracker_samples}"
+
     jobs = [
         {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else ""), "method": m, "scenario": s, "object": o, "seed": args.seed + i,
-         **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {})}
+         **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {}),
+         **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
     results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking")
@@ -211,9 +223,10 @@ def main(argv: list[str] | None = None) -> None:
 
         ckpt = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT)
         per_call = [r["policy_ms_per_call"] for r in results if r["method"] == "diffusion" and "policy_ms_per_call" in r]
-        lat = measure_latency(str(ckpt))
+        lat = measure_latency(str(ckpt), samples=args.tracker_samples)
+        n_h = "one horizon" if args.tracker_samples == 1 else f"{args.tracker_samples} horizons averaged"
         extra += (f"- diffusion tracker: checkpoint `{ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt}`; "
-                  f"inference latency per call (DDIM, 10 steps, one horizon): median {lat['median_ms']:.1f} ms, "
+                  f"inference latency per call (DDIM, 10 steps, {n_h}): median {lat['median_ms']:.1f} ms, "
                   f"p90 {lat['p90_ms']:.1f} ms over {lat['calls']} calls with {lat['threads']} torch threads "
                   f"(dedicated run after the trials); inside the trials (1 thread per worker, {args.workers} workers) "
                   f"median {np.median(per_call):.1f} ms per call, one call per k_h = 5 steps\n")

@@ -149,6 +149,35 @@ def test_shipped_checkpoint_loads_and_acts_within_the_size_budget():
     assert tracker.n_calls == 1
 
 
+def test_n_samples_averages_horizons_denoised_in_one_batch():
+    """``n_samples=4``: the horizon is the mean of the 4 horizons the model samples from the same
+    noise (one batch), rotations re-orthonormalised; ``n_samples=1`` is a single sample."""
+    import torch
+
+    from activepose_envs.geometry import pose_to_vec9
+    from policies.tracking.diffusion import ENV_KEY, STATE_KEY
+
+    rng = np.random.default_rng(5)
+    s = np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)).astype(np.float32)
+    e = np.c_[np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)), np.ones(5)].astype(np.float32)
+    avg = DiffusionTracker(config=DiffusionTrackerConfig(n_samples=4), seed=3)
+    got = avg.predict_horizon(s, e)
+    one = DiffusionTracker(seed=3)  # the same weights
+    batch = one.preprocessor({STATE_KEY: torch.from_numpy(s)[None].expand(4, -1, -1),
+                              ENV_KEY: torch.from_numpy(e)[None].expand(4, -1, -1)})
+    obs = {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]}
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(3)
+        samples = one.policy.diffusion.sample_future(obs, generator=g).numpy().astype(np.float64)
+    assert samples.std(axis=0)[:, :3].max() > 1e-4  # the 4 samples differ ...
+    np.testing.assert_allclose(got[:, :3], samples.mean(axis=0)[:, :3], atol=1e-5)  # ... and are averaged
+    for v in got:
+        vec9_to_pose(v, strict=True)  # valid rotations
+    assert one.predict_horizon(s, e).shape == (10, 9)
+    with pytest.raises(ValueError, match="n_samples"):
+        DiffusionTrackerConfig(n_samples=0)
+
+
 @_NO_CKPT
 @pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 9.4 epochs on CPU (paper: 2,000) and "
                    "loses the part on this held-out motion after 36 steps (13.8 % SR on the linear scenario); see "

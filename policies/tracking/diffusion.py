@@ -61,6 +61,10 @@ class DiffusionTrackerConfig:
 
     ``rotation_weight`` (m/rad) weighs rotation against translation in the arc length that
     time-parameterises the executed segment; ``device`` is where the model runs.
+    ``n_samples``: horizons denoised per call (one batch) and averaged (positions, and R6D
+    re-orthonormalised) before the tail is taken -- 1 is the paper's single sample; more trade
+    latency for less sampling jitter (the model's spread grows from ~9 mm at the first to
+    ~31 mm at the last predicted pose).
     """
 
     history: int = 5  # H
@@ -68,6 +72,7 @@ class DiffusionTrackerConfig:
     executed_tail: int = 5  # k_h
     rotation_weight: float = 0.1
     device: str = "cpu"
+    n_samples: int = 1
 
     def __post_init__(self) -> None:
         if self.history < 1:
@@ -77,6 +82,8 @@ class DiffusionTrackerConfig:
                 f"executed_tail k_h must be in [1, K={self.prediction_horizon}], got {self.executed_tail}")
         if self.rotation_weight < 0:
             raise ValueError(f"rotation_weight must be >= 0, got {self.rotation_weight}")
+        if self.n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
 
 
 def _interp_pose(T0: NDArray, T1: NDArray, u: float) -> NDArray:
@@ -192,17 +199,22 @@ class DiffusionTracker:
                              f"{states.shape} and {env_states.shape}")
         batch = {STATE_KEY: torch.from_numpy(states)[None], ENV_KEY: torch.from_numpy(env_states)[None]}
         batch = self.preprocessor(batch)
+        n = self.config.n_samples
         with torch.no_grad():
             model = self.policy.diffusion
-            obs = {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]}
+            obs = {STATE_KEY: batch[STATE_KEY].expand(n, -1, -1), ENV_KEY: batch[ENV_KEY].expand(n, -1, -1)}
             if hasattr(model, "sample_future"):  # activepose_diffusion: relative frames, inside the model
                 future = model.sample_future(obs, generator=self._generator)[:, :K]
             else:  # LeRobot's diffusion: base-frame poses, normalised by the processors
                 cond = model._prepare_global_conditioning(obs)
-                future = model.conditional_sample(1, global_cond=cond, generator=self._generator)[:, H - 1:H - 1 + K]
+                future = model.conditional_sample(n, global_cond=cond, generator=self._generator)[:, H - 1:H - 1 + K]
             future = self.postprocessor(future)
         self.n_calls += 1
-        return future[0].cpu().numpy().astype(np.float64)
+        out = future.cpu().numpy().astype(np.float64)
+        if n == 1:
+            return out[0]
+        mean = out.mean(axis=0)  # R6D mean, re-orthonormalised (small spread: a good rotation mean)
+        return pose_to_vec9(vec9_to_pose(mean))
 
     def seed(self, seed: int) -> None:
         """Re-seed the diffusion sampling noise (reproducible, paired trials)."""
