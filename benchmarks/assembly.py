@@ -62,8 +62,10 @@ def _setup(method_name: str, job: dict):
 #: Bumped when a change outside this file makes earlier trials incomparable; only trials of
 #: the current version are resumed and tabulated. 2: the assessor judges real crops in its
 #: training distribution (ObjectScene lighting fix) and the estimator's final polish (v1 trials
-#: archived in results/archive/).
-RESULTS_VERSION = 2
+#: archived in results/archive/). 3: the tracking view is chosen over the full circle of
+#: azimuths and, when the camera-first view sees < 30 % of the socket, after the carry (v2
+#: trials stay in the jsonl, not tabulated; v2 table in results/archive/assembly_v2.md).
+RESULTS_VERSION = 3
 
 
 def _checkpoint_tag(checkpoint: str | None) -> str:

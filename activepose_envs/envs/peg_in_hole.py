@@ -98,6 +98,9 @@ class PegInHoleConfig:
     lift_height: float = 0.12
     carry_hover: float = 0.07  # m: the carry ends with the peg tip this far above the nominal hole mouth
     survey_standoff: float = 0.45  # m: the wrist camera's view of peg and socket during the pick
+    #: below this visible fraction of the socket in the camera-first tracking view, the peg is
+    #: carried first and the view chosen again (the arm over the pick area may block the others)
+    min_socket_visibility: float = 0.3
     grasp_tol: tuple[float, float] = (0.004, 8.0)  # (m, deg): peg in hand vs the planned grasp
     seat: SeatTolerance = field(default_factory=SeatTolerance)
     contact: ContactConfig = field(default_factory=ContactConfig)
@@ -407,7 +410,7 @@ class PegInHoleEnv(EstimationEnv):
         q_start_home = q_now.copy()
         q_start_home[ids.sensing_qpos] = self.workcell.config.sensing_home
         for el in (30.0, 45.0, 60.0):
-            for az in np.arange(-20.0, 161.0, 30.0):
+            for az in np.arange(-20.0, 340.0, 30.0):
                 e, a = np.radians(el), np.radians(az)
                 d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
                 T_view = self.T_base_world @ look_at(aim + self.task.survey_standoff * d, aim)
@@ -435,7 +438,7 @@ class PegInHoleEnv(EstimationEnv):
                     sock = sv.visible_fraction if sv.in_fov else 0.0
                     score = min(worst, sock, 0.6) + 0.05 * (worst + sock)  # both well enough in view
                     scored.append((score, q_view, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, worst peg "
-                                                  f"visibility {worst:.2f}, socket visibility {sock:.2f}"))
+                                                  f"visibility {worst:.2f}, socket visibility {sock:.2f}", sock))
         self.data.qpos[:] = q_now
         self.data.qvel[:] = qvel
         mujoco.mj_forward(self.model, self.data)
@@ -444,13 +447,18 @@ class PegInHoleEnv(EstimationEnv):
         # straight in joint space, or through its home posture.
         q0 = self.data.qpos[ids.sensing_qpos].copy()
         q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-        for score, q_goal, text in scored:
+        for score, q_goal, text, sock in scored:
             for path in ([q0, q_goal], [q0, q_home, q_goal]):
                 if all(self._sensing_path_free(a, b) for a, b in zip(path[:-1], path[1:])):
                     traj = JointTrajectory.plan(np.vstack(path))
                     follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
-                    return {"view": text + (" (via home)" if len(path) == 3 else "")}
-        return {"view": "no collision-free tracking view (the camera stays)"}
+                    return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
+        return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
+
+    def _move_sensing(self, path: list[NDArray]) -> None:
+        """Move the sensing arm along joint-space waypoints (minimum-jerk, then settle)."""
+        traj = JointTrajectory.plan(np.vstack(path))
+        follow(self.model, self.data, traj, self.ids.sensing_qpos, self.ids.sensing_act, None, settle_time=0.2)
 
     def _sensing_path_free(self, q0: NDArray, q1: NDArray, n: int = 12) -> bool:
         return self._arm_path_free("sensing", q0, q1, n)
@@ -578,21 +586,35 @@ class PegInHoleEnv(EstimationEnv):
         if grasp["ok"]:
             T_world_est = self.T_world_base @ T_base_est
             if self.tracker_camera == "wrist":
-                # Camera first (the manipulation arm is still over the pick area), carry second;
-                # if the carry would then sweep through the sensing arm, carry first instead.
+                # Camera first (the manipulation arm is still over the pick area), carry second.
+                # Carry first and choose the view after it if the carry would sweep through the
+                # sensing arm, or if the camera-first view sees too little of the socket (the
+                # views that would see it can be blocked by the arm still over the pick area).
                 q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
                 view = self._tracking_view(T_world_est)
+                q_first = self.data.qpos[self.ids.sensing_qpos].copy()
                 configs = self._transfer_configs(T_world_est)
-                if len(configs) >= 2 and all(self._arm_path_free("manip", a, b)
-                                             for a, b in zip(configs[:-1], configs[1:])):
+
+                def carry_free() -> bool:
+                    return len(configs) >= 2 and all(self._arm_path_free("manip", a, b)
+                                                     for a, b in zip(configs[:-1], configs[1:]))
+
+                socket_poor = view["socket_visibility"] < self.task.min_socket_visibility
+                was_free = carry_free()
+                if was_free and not socket_poor:
                     self._record["carry"] = self._carry(T_world_est)
                 else:
-                    traj = JointTrajectory.plan(np.vstack([self.data.qpos[self.ids.sensing_qpos], q_keep]))
-                    follow(self.model, self.data, traj, self.ids.sensing_qpos, self.ids.sensing_act, None,
-                           settle_time=0.2)
-                    self._record["carry"] = self._carry(T_world_est)
-                    view = self._tracking_view(T_world_est)
-                    view["order"] = "carry first"
+                    self._move_sensing([q_first, q_keep])
+                    if was_free and not carry_free():  # the carry would hit the camera here: as before
+                        self._move_sensing([q_keep, q_first])
+                        self._record["carry"] = self._carry(T_world_est)
+                    else:
+                        self._record["carry"] = self._carry(T_world_est)
+                        first = view
+                        view = self._tracking_view(T_world_est)
+                        view["order"] = ("carry first" if not was_free else
+                                         f"carry first (the camera-first view saw {first['socket_visibility']:.2f} "
+                                         "of the socket)")
                 self._record["tracking_view"] = view
             else:
                 self._record["carry"] = self._carry(T_world_est)
