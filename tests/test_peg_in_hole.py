@@ -61,8 +61,8 @@ def test_socket_admits_the_keyed_peg_only():
     assert not flipped.seated() and flipped.tilt_deg > 30.0
 
 
-def _insert(env, T_est):
-    obs, info = env.reset(seed=SEED)
+def _insert(env, T_est, seed: int = SEED):
+    obs, info = env.reset(seed=seed)
     T = info["privileged"]["T_base_obj"] if T_est is None else T_est(info["privileged"]["T_base_obj"])
     obs, _, terminated, _, info = env.step(action_from_poses(obs["camera_pose"], T, True))
     ctl, cam = PoseInsertionController(), BothInView()
@@ -81,6 +81,17 @@ def test_perfect_pose_insertion_succeeds(env):
     assert info["grasp"]["ok"] and not info["grasp"]["wrong_pose"]
     assert info["seat"]["insertion_mm"] >= (SOCKET_DEPTH - SeatTolerance().depth) * 1e3
     assert info["peak_force"] < SeatTolerance().max_force
+
+
+def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env):
+    """Seed 14: every view the camera can reach before the carry sees <= 20 % of the socket (the
+    arm over the pick area blocks the others); the env carries first, re-chooses the view, and the
+    insertion starts with the socket in view and succeeds."""
+    info = _insert(env, None, seed=14)
+    view = info["tracking_view"]
+    assert view["order"].startswith("carry first (the camera-first view saw"), view
+    assert view["socket_visibility"] >= env.unwrapped.task.min_socket_visibility
+    assert info["socket_ever_tracked"] and info["is_success"], info["failure_cause"]
 
 
 def test_flipped_estimate_grasps_wrong_and_jams(env):

@@ -640,7 +640,7 @@ class PegInHoleEnv(EstimationEnv):
                 "seat": {"insertion_mm": s.insertion * 1e3, "lateral_mm": s.lateral * 1e3,
                          "tilt_deg": s.tilt_deg, "yaw_deg": s.yaw_deg},
                 "estimation": self._record.get("estimation"), "grasp": self._record.get("grasp"),
-                "tracker": self._record.get("tracker"),
+                "tracker": self._record.get("tracker"), "tracking_view": self._record.get("tracking_view"),
                 "socket_ever_tracked": bool(self.socket_tracker.ever_valid),
                 "privileged": {"T_base_obj": self.T_base_obj_true(),
                                "T_base_socket": self.T_base_world @ self.socket.pose(self.data)}}
