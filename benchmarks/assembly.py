@@ -78,6 +78,20 @@ def _checkpoint_tag(checkpoint: str | None) -> str:
         raise SystemExit(str(e)) from None
 
 
+def _runs_of_version(log: str, version: int) -> str:
+    """The entries of ``assembly_runs.md`` that added trials of results ``version`` (entries
+    written before the version was logged belong to version 2 or older)."""
+    import re
+
+    entries = [e.strip() for e in re.split(r"\n(?=\d+ trial\(s\) )", "\n" + log) if e.strip()]
+    keep = []
+    for e in entries:
+        m = re.match(r"\d+ trial\(s\) \(results version (\d+)\)", e)
+        if (int(m.group(1)) if m else 2) == version:
+            keep.append(e)
+    return "\n\n".join(keep)
+
+
 def run_one(job: dict) -> dict:
     from policies.assembly.methods import run_episode
 
@@ -162,7 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     runs_log = args.out / "assembly_runs.md"
     if n_new:  # the provenance of every run that added trials (earlier ones are read back)
         with open(runs_log, "a") as f:
-            f.write(f"\n{n_new} trial(s) added by:\n" + provenance("benchmarks.assembly") + "\n")
+            f.write(f"\n{n_new} trial(s) (results version {RESULTS_VERSION}) added by:\n"
+                    + provenance("benchmarks.assembly") + "\n")
     run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
@@ -185,7 +200,8 @@ def main(argv: list[str] | None = None) -> None:
 
     results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)
-    runs = runs_log.read_text().strip() if runs_log.is_file() else provenance("benchmarks.assembly")
+    runs = _runs_of_version(runs_log.read_text(), RESULTS_VERSION) if runs_log.is_file() else ""
+    runs = runs or provenance("benchmarks.assembly")
     intro = "\n".join([
         "# Peg-in-hole assembly (paper Table V, simulation)",
         "",
