@@ -65,7 +65,9 @@ def _setup(method_name: str, job: dict):
 #: archived in results/archive/). 3: the tracking view is chosen over the full circle of
 #: azimuths and, when the camera-first view sees < 30 % of the socket, after the carry (v2
 #: trials stay in the jsonl, not tabulated; v2 table in results/archive/assembly_v2.md).
-RESULTS_VERSION = 3
+#: 4: for that carry the camera also waits at its home posture when the carry would hit it
+#: where it was (v3: commit 759e7fe's table, same session).
+RESULTS_VERSION = 4
 
 
 def _checkpoint_tag(checkpoint: str | None) -> str:

@@ -589,7 +589,8 @@ class PegInHoleEnv(EstimationEnv):
                 # Camera first (the manipulation arm is still over the pick area), carry second.
                 # Carry first and choose the view after it if the carry would sweep through the
                 # sensing arm, or if the camera-first view sees too little of the socket (the
-                # views that would see it can be blocked by the arm still over the pick area).
+                # views that would see it can be blocked by the arm still over the pick area);
+                # the camera waits where it was, or at home if the carry would hit it there.
                 q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
                 view = self._tracking_view(T_world_est)
                 q_first = self.data.qpos[self.ids.sensing_qpos].copy()
@@ -605,8 +606,13 @@ class PegInHoleEnv(EstimationEnv):
                     self._record["carry"] = self._carry(T_world_est)
                 else:
                     self._move_sensing([q_first, q_keep])
+                    q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
+                    if was_free and not carry_free() and self._sensing_path_free(q_keep, q_home):
+                        self._move_sensing([q_keep, q_home])  # park the camera at home for the carry
+                        if not carry_free():
+                            self._move_sensing([q_home, q_keep])
                     if was_free and not carry_free():  # the carry would hit the camera here: as before
-                        self._move_sensing([q_keep, q_first])
+                        self._move_sensing([self.data.qpos[self.ids.sensing_qpos].copy(), q_first])
                         self._record["carry"] = self._carry(T_world_est)
                     else:
                         self._record["carry"] = self._carry(T_world_est)
