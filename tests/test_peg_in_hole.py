@@ -83,11 +83,13 @@ def test_perfect_pose_insertion_succeeds(env):
     assert info["peak_force"] < SeatTolerance().max_force
 
 
-def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env):
-    """Seed 14: every view the camera can reach before the carry sees <= 20 % of the socket (the
-    arm over the pick area blocks the others); the env carries first, re-chooses the view, and the
-    insertion starts with the socket in view and succeeds."""
-    info = _insert(env, None, seed=14)
+@pytest.mark.parametrize("seed", [14, 2])
+def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env, seed):
+    """Seeds 14 and 2: every view the camera can reach before the carry sees <= 20 % of the socket
+    (the arm over the pick area blocks the others); the env carries first (seed 2: with the camera
+    parked at home, where the carry cannot hit it), re-chooses the view, and the insertion starts
+    with the socket in view and succeeds."""
+    info = _insert(env, None, seed=seed)
     view = info["tracking_view"]
     assert view["order"].startswith("carry first (the camera-first view saw"), view
     assert view["socket_visibility"] >= env.unwrapped.task.min_socket_visibility
