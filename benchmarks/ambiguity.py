@@ -136,14 +136,22 @@ def draw_reliability(panels: list[tuple[str, list[tuple[float, float, int]], flo
     img.save(path)
 
 
+def top1_wrong(T_est: np.ndarray, T_true: np.ndarray) -> bool:
+    """Whether an estimate misses the true pose by more than the env's success tolerance
+    (> 5 mm or > 5 deg, plain pose error)."""
+    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
+    from activepose_envs.geometry import pose_error
+
+    dt, dr = pose_error(T_est, T_true)
+    return bool(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
+
+
 def noise_redraws(part, estimator, views, draws: int, seed: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Entropy and top-1-wrong of ``estimator`` on ``draws`` fresh depth-noise draws of each of
     ``views`` ([(SyntheticView, hypotheses)]) -> (H, wrong) of shape (len(views), draws), and on
     the noise-free depth of each view -> (H, wrong) of shape (len(views),); NaN where an estimate
     is invalid.  Nothing is computed (all NaN) for ``draws <= 0``."""
-    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
-    from activepose_envs.geometry import pose_error
     from activepose_envs.perception.views import ViewSampler
 
     n = len(views)
@@ -155,8 +163,7 @@ def noise_redraws(part, estimator, views, draws: int, seed: int
     def label(h, v) -> tuple[float, float]:
         if not h.valid:
             return np.nan, np.nan
-        dt, dr = pose_error(h.best, v.T_cam_obj)
-        return float(h.entropy), float(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
+        return float(h.entropy), float(top1_wrong(h.best, v.T_cam_obj))
 
     rng = np.random.default_rng(seed)
     K = views[0][0].obs.intrinsics
@@ -191,9 +198,8 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
     entropy/wrong ``H0``/``W0``, the redraws ``Hr``/``Wr`` (views x draws) and the noise-free
     estimates ``Hc``/``Wc`` (NaN = no valid estimate)."""
     nan = float("nan")
-    if Hr.shape[1] == 0:
-        return {"flips": nan, "ceil_ent": nan, "ceil_wrong": nan, "auroc_ent_avg": nan, "auroc_wrong_rate": nan,
-                "auroc_ent_clean": nan, "auroc_wrong_clean": nan}
+    undefined = {k: nan for k in ("flips", "ceil_ent", "ceil_wrong", "auroc_ent_avg", "auroc_wrong_rate",
+                                  "auroc_ent_clean", "auroc_wrong_clean")}
     y0, w0 = H0 >= threshold, np.asarray(W0, bool)
     flips, ce, cw = [], [], []
     for r in range(Hr.shape[1]):
@@ -204,9 +210,8 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
         flips.append(np.mean((h >= threshold) != y0[ok]))
         ce.append(auroc(h[y0[ok]], h[~y0[ok]]))
         cw.append(auroc(h[w0[ok]], h[~w0[ok]]))
-    if not flips:
-        return {k: nan for k in ("flips", "ceil_ent", "ceil_wrong", "auroc_ent_avg", "auroc_wrong_rate",
-                                 "auroc_ent_clean", "auroc_wrong_clean")}
+    if not flips:  # no redraws, or none gave a valid estimate
+        return undefined
     Hall = np.column_stack([H0, Hr])
     Wall = np.column_stack([np.asarray(W0, float), Wr])
     y_avg = np.nanmean(Hall, axis=1) >= threshold
@@ -225,8 +230,6 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
     crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
     import gymnasium as gym
 
-    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
-    from activepose_envs.geometry import pose_error
     from activepose_envs.perception import Observation
     from activepose_envs.perception.crops import object_crop
 
@@ -244,10 +247,9 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
             if not hyp.valid:
                 continue
             T_est = np.asarray(obs["camera_pose"]) @ hyp.best
-            dt, dr = pose_error(T_est, info["privileged"]["T_base_obj"])  # as the env scores success
             crops.append(object_crop(o.rgb, o.mask))
             H.append(float(hyp.entropy))
-            wrong.append(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
+            wrong.append(top1_wrong(T_est, info["privileged"]["T_base_obj"]))  # as the env scores success
     finally:
         for env in envs.values():
             env.close()
@@ -280,8 +282,6 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     import activepose_envs  # noqa: F401  (selects the GL backend)
-    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
-    from activepose_envs.geometry import pose_error
     from activepose_envs.objects import resolve_object
     from activepose_envs.perception import RenderCompareEstimator
     from activepose_envs.perception.canonical import CanonicalConfig, canonical_views
@@ -327,8 +327,7 @@ def main(argv: list[str] | None = None) -> None:
         crops, H, views = render_labelled_views(part, est, args.views, 1000 + args.seed + i, cfg, keep_views=True)
         p = np.asarray(model.assess(crops), float)
         y = H >= cfg.label_threshold
-        wrong = np.array([(lambda e: e[0] > SUCCESS_TRANS_TOL or e[1] > SUCCESS_ROT_TOL_DEG)(pose_error(h.best, v.T_cam_obj))
-                          for v, h in views])
+        wrong = np.array([top1_wrong(h.best, v.T_cam_obj) for v, h in views])
         ece, bins = reliability(p, y.astype(float))
         Hr, Wr, Hc, Wc = noise_redraws(part, est, views, args.noise_draws, 3000 + args.seed + i)
         nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)

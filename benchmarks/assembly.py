@@ -183,22 +183,15 @@ def main(argv: list[str] | None = None) -> None:
     run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
-    # the checkpoint is hashed only when a diffusion-tracked trial is looked at
-    known = [t for t in tag.values() if t]
-    tags: dict[str, str] = {"diffusion": known[0]} if known else {}
-
-    def diffusion_tag() -> str:
-        if "diffusion" not in tags:
-            tags["diffusion"] = _checkpoint_tag(args.checkpoint)
-        return tags["diffusion"]
-
+    # (the checkpoint is hashed only when a diffusion-tracked trial is looked at; checkpoint_digest
+    # caches the hash per file size and mtime)
     def trial_tag(r: dict) -> str:  # records written before the tag had its own field keep it in the key
         return r["checkpoint_tag"] if "checkpoint_tag" in r else r["key"].split("|")[3]
 
     def current(r: dict) -> bool:  # this version, these methods and seeds; diffusion trials of this checkpoint
         return (r.get("version", 1) == RESULTS_VERSION and r["method"] in methods
                 and args.seed <= r["seed"] < args.seed + args.trials
-                and (r.get("camera") != "diffusion" or trial_tag(r) == diffusion_tag()))
+                and (r.get("camera") != "diffusion" or trial_tag(r) == _checkpoint_tag(args.checkpoint)))
 
     results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)

@@ -54,9 +54,7 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "diffusion":
         import torch
 
-        from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker
-
-        from policies.tracking.diffusion import DiffusionTrackerConfig
+        from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig
 
         ckpt = str((job or {}).get("checkpoint") or DEFAULT_CHECKPOINT)
         n = int((job or {}).get("tracker_samples", 1))
@@ -182,7 +180,6 @@ def main(argv: list[str] | None = None) -> None:
             ap.error("--tracker-samples must be >= 1")
         if args.tracker_samples != 1:  # a different tracker: its own trials
             ckpt_tag += f"|n{args.tracker_samples}"
-
     jobs = [
         {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else ""), "method": m, "scenario": s, "object": o, "seed": args.seed + i,
          **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {}),

@@ -450,8 +450,7 @@ class PegInHoleEnv(EstimationEnv):
         for score, q_goal, text, sock in scored:
             for path in ([q0, q_goal], [q0, q_home, q_goal]):
                 if all(self._sensing_path_free(a, b) for a, b in zip(path[:-1], path[1:])):
-                    traj = JointTrajectory.plan(np.vstack(path))
-                    follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
+                    self._move_sensing(path)
                     return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
         return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
 
@@ -606,13 +605,16 @@ class PegInHoleEnv(EstimationEnv):
                     self._record["carry"] = self._carry(T_world_est)
                 else:
                     self._move_sensing([q_first, q_keep])
-                    q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-                    if was_free and not carry_free() and self._sensing_path_free(q_keep, q_home):
-                        self._move_sensing([q_keep, q_home])  # park the camera at home for the carry
-                        if not carry_free():
-                            self._move_sensing([q_home, q_keep])
-                    if was_free and not carry_free():  # the carry would hit the camera here: as before
-                        self._move_sensing([self.data.qpos[self.ids.sensing_qpos].copy(), q_first])
+                    blocked = was_free and not carry_free()  # the camera's start posture is in the carry's way
+                    if blocked:
+                        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
+                        if self._sensing_path_free(q_keep, q_home):
+                            self._move_sensing([q_keep, q_home])  # park the camera at home for the carry
+                            blocked = not carry_free()
+                            if blocked:
+                                self._move_sensing([q_home, q_keep])
+                    if blocked:  # nowhere for the camera to wait: camera first, as before
+                        self._move_sensing([q_keep, q_first])
                         self._record["carry"] = self._carry(T_world_est)
                     else:
                         self._record["carry"] = self._carry(T_world_est)

@@ -102,7 +102,6 @@ class DemoRecorder:
                 raise FileExistsError(f"{self.root} exists and is not a LeRobot dataset; choose an empty folder")
             self.dataset = LeRobotDataset.create(repo_id, fps=fps, features=features(image_size), root=self.root,
                                                  robot_type="dual_panda_activepose", use_videos=self.with_images)
-        self.with_images = "observation.images.wrist" in self.dataset.features
 
     @property
     def num_episodes(self) -> int:
