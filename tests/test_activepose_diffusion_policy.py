@@ -18,9 +18,9 @@ from lerobot.policies.utils import populate_queues  # noqa: E402
 STATE, ENV, ACTION = "observation.state", "observation.environment_state", "action"
 
 
-def _policy(seed: int = 0):
+def _policy(seed: int = 0, **config):
     torch.manual_seed(seed)
-    cfg = ActivePoseDiffusionConfig(
+    cfg = ActivePoseDiffusionConfig(**config,
         input_features={STATE: PolicyFeature(FeatureType.STATE, (9,)), ENV: PolicyFeature(FeatureType.ENV, (10,))},
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))}, device="cpu")
     policy = get_policy_class("activepose_diffusion")(cfg)
@@ -88,6 +88,47 @@ def test_sampled_future_is_in_the_base_frame_and_select_action_executes_its_tail
     np.testing.assert_allclose(expected[-1, :3], future[0, -1, :3].numpy(), atol=1e-5)  # ends on bTe^{t+K}
 
 
+def _moved(x: torch.Tensor, G: np.ndarray) -> torch.Tensor:
+    """Poses ``x`` (B, T, >=9) with the rigid motion ``G`` (4x4) applied to each (extras kept)."""
+    out = x.clone()
+    T = vec9_to_pose(x[..., :9].double().numpy())
+    out[..., :9] = torch.tensor(pose_to_vec9(G @ T), dtype=x.dtype)
+    return out
+
+
+def test_flange_frame_sees_the_scene_as_the_camera_does_and_maps_back_exactly():
+    """relative_frame="flange": moving and turning the whole scene (flange, part and targets
+    together) changes nothing the model sees except the current flange's own absolute pose, and
+    sampled horizons come back to the base frame through the current flange pose."""
+    policy = _policy(relative_frame="flange")
+    s, e = _history(np.random.default_rng(2))
+    a = torch.cat([s, s + 0.01 * torch.randn_like(s), s[:, :4]], dim=1)  # 14 targets near the flange
+    G = make_pose(axis_angle_to_matrix(np.array([0.3, -1.0, 0.4]), 0.9), np.array([0.1, 0.05, -0.04]))
+    m0, _ = policy.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
+    m1, _ = policy.diffusion.to_model_frame({STATE: _moved(s, G), ENV: _moved(e, G), ACTION: _moved(a, G)})
+    torch.testing.assert_close(m0[ENV], m1[ENV], atol=1e-5, rtol=0)
+    torch.testing.assert_close(m0[ACTION], m1[ACTION], atol=1e-5, rtol=0)
+    torch.testing.assert_close(m0[STATE][:, :-1], m1[STATE][:, :-1], atol=1e-5, rtol=0)
+    assert not torch.allclose(m0[STATE][:, -1], m1[STATE][:, -1], atol=1e-3)  # where the flange is
+    torch.testing.assert_close(m0[STATE][:, -1, 3:], s[:, -1, 3:])  # its absolute R6D
+    # The part seen from the flange: 0.35 m below a tilted flange, i.e. not along the base -z axis.
+    p_rel = m0[ENV][0, -1, :3].double().numpy() * policy.config.translation_scale
+    R_e = vec9_to_pose(s[0, -1].double().numpy())[:3, :3]
+    np.testing.assert_allclose(R_e @ p_rel, e[0, -1, :3].double().numpy() - s[0, -1, :3].double().numpy(), atol=1e-5)
+    # Round trip of the action horizon, and sample_future = the raw sample mapped back.
+    ref, R = policy.diffusion._reference(s)
+    back = policy.diffusion.from_model_frame(m0[ACTION], ref, R)
+    np.testing.assert_allclose(vec9_to_pose(back.double().numpy()), vec9_to_pose(a.double().numpy()), atol=1e-5)
+    noise = torch.randn(1, policy.config.horizon, 9, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        future = policy.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
+        cond = policy.diffusion._prepare_global_conditioning(m0)
+        raw = policy.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14]
+    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(
+        np.c_[raw[0, :, :3].double().numpy() * policy.config.translation_scale, raw[0, :, 3:].double().numpy()])
+    np.testing.assert_allclose(vec9_to_pose(future[0].double().numpy()), expected, atol=1e-5)
+
+
 def test_config_rejects_an_action_queue_that_is_not_the_executed_tail():
     with pytest.raises(ValueError, match="n_action_steps"):
         ActivePoseDiffusionConfig(n_action_steps=8, executed_tail=5)
@@ -95,3 +136,5 @@ def test_config_rejects_an_action_queue_that_is_not_the_executed_tail():
         ActivePoseDiffusionConfig(n_action_steps=11, executed_tail=11)
     with pytest.raises(ValueError, match="translation_scale"):
         ActivePoseDiffusionConfig(translation_scale=0.0)
+    with pytest.raises(ValueError, match="relative_frame"):
+        ActivePoseDiffusionConfig(relative_frame="camera")

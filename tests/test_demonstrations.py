@@ -140,3 +140,69 @@ def test_record_command_builds_a_state_only_multi_part_dataset(tmp_path):
     with pytest.raises(ValueError, match="has no wrist video"):
         DemoRecorder(root, "local/multi", image_size=(224, 224))
     assert DemoRecorder(root, "local/multi", image_size=None).num_episodes == 2
+
+
+def test_perturbation_is_a_smooth_offset_with_the_configured_spread():
+    """DART noise: stationary 1-sigma per axis as configured, correlated over tau (not white
+    jitter), applied in the flange frame; a zero config or bad values are refused or inert."""
+    from activepose_envs.geometry import invert, pose_to_vec9, rotation_log, vec9_to_pose
+    from policies.teleop.perturbation import ActionPerturbation, PerturbationConfig
+
+    cfg = PerturbationConfig(rot_deg=4.0, pos_m=0.015, tau_s=0.8)
+    pert = ActionPerturbation(cfg, seed=0)
+    T = vec9_to_pose(np.r_[0.4, -0.1, 0.5, 1, 0, 0, 0, 0, -1.0])
+    a = pose_to_vec9(T)
+    offs = []
+    for ep in range(40):
+        pert.reset(seed=ep)
+        for _ in range(100):
+            off = invert(T) @ vec9_to_pose(pert.executed(a))  # the offset, in the flange frame
+            offs.append(np.r_[off[:3, 3], rotation_log(off[:3, :3])])
+    offs = np.array(offs).reshape(40, 100, 6)
+    std = offs.reshape(-1, 6).std(axis=0)
+    np.testing.assert_allclose(std[:3], 0.015, rtol=0.15)
+    np.testing.assert_allclose(np.degrees(std[3:]), 4.0, rtol=0.15)
+    lag1 = np.mean([np.corrcoef(offs[e, :-1, 0], offs[e, 1:, 0])[0, 1] for e in range(40)])
+    assert lag1 > 0.8  # exp(-0.1 / 0.8) = 0.88
+    assert not PerturbationConfig(rot_deg=0.0, pos_m=0.0).enabled
+    with pytest.raises(ValueError, match="rot_deg"):
+        PerturbationConfig(rot_deg=float("nan"))
+    with pytest.raises(ValueError, match="tau_s"):
+        PerturbationConfig(tau_s=0.0)
+
+
+def test_perturbed_recording_stores_the_experts_targets_not_the_executed_ones(tmp_path):
+    """The env executes the disturbed target (the part drifts off the optical axis), the dataset
+    keeps the expert's own target at each visited state, and the record command takes the flags."""
+    from activepose_envs.geometry import invert, vec9_to_pose
+    from policies.teleop import record
+    from policies.teleop.perturbation import ActionPerturbation, PerturbationConfig
+    from policies.tracking.base import T_E_C
+
+    env = gym.make("ActivePose/TrackLinear-v0", config=SHORT)
+    rec = DemoRecorder(tmp_path / "dart", "local/dart", image_size=None)
+    sent: list[np.ndarray] = []
+    expert = ScriptedExpert(env, seed=4)
+    pert = ActionPerturbation(PerturbationConfig(rot_deg=4.0, pos_m=0.015), seed=None)
+    step = env.step
+
+    def spy(action):
+        sent.append(np.asarray(action, dtype=float))
+        return step(action)
+
+    env.step = spy
+    out = rec.record_episode(env, expert, seed=4, task=TASKS["linear"], perturbation=pert)
+    rec.finalize()
+    assert out.saved and out.frames == 12
+    ds = LeRobotDataset("local/dart", root=tmp_path / "dart")
+    actions = np.stack([ds[i]["action"].numpy() for i in range(ds.num_frames)])
+    states = np.stack([ds[i]["observation.state"].numpy() for i in range(ds.num_frames)])
+    objs = np.stack([ds[i]["observation.environment_state"].numpy() for i in range(ds.num_frames)])
+    # Executed and recorded differ by the offset (about 1.5 cm / 4 degrees), each step.
+    assert np.all(np.linalg.norm(np.stack(sent)[:, :3] - actions[:, :3], axis=1) > 1e-4)
+    # ... and the part is seen off-axis, as it never is in clean demonstrations (< 1 degree).
+    p = (invert(vec9_to_pose(states.astype(float)) @ T_E_C) @ vec9_to_pose(objs[:, :9].astype(float)))[:, :3, 3]
+    assert np.degrees(np.arctan2(np.linalg.norm(p[:, :2], axis=1), p[:, 2])).max() > 2.0
+    env.close()
+    with pytest.raises(SystemExit):  # argparse error naming the flag
+        record.main(["--root", str(tmp_path / "bad"), "--state-only", "--perturb-rot-deg", "-1"])

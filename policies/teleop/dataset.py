@@ -19,6 +19,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .perturbation import ActionPerturbation
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 STATE_NAMES = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21"]
@@ -108,12 +110,17 @@ class DemoRecorder:
         return int(self.dataset.num_episodes)
 
     def record_episode(self, env, policy, seed: int, task: str,
-                       keep_failed: bool = False, on_step: Callable[[int], None] | None = None) -> EpisodeOutcome:
+                       keep_failed: bool = False, on_step: Callable[[int], None] | None = None,
+                       perturbation: "ActionPerturbation | None" = None) -> EpisodeOutcome:
         """Run one episode of ``policy`` in ``env`` (``obs_type="pixels_state"``) and save it.
 
-        Failed episodes (pose-loss) are discarded unless ``keep_failed``.
+        Failed episodes (pose-loss) are discarded unless ``keep_failed``. With ``perturbation``
+        (DART, :mod:`policies.teleop.perturbation`) the env executes the policy's target
+        disturbed by it, while the recorded ``action`` is the policy's own target.
         """
         obs, info = env.reset(seed=seed)
+        if perturbation is not None:
+            perturbation.reset(seed)
         if self.with_images and "pixels" not in obs:
             raise ValueError("record with obs_type='pixels_state' so the wrist images are stored "
                              "(or create the recorder with image_size=None for a state-only dataset)")
@@ -132,7 +139,8 @@ class DemoRecorder:
                     frame["observation.images.wrist"] = obs["pixels"]["wrist"]
                 self.dataset.add_frame(frame)
                 n += 1
-                obs, _, terminated, truncated, info = env.step(action)
+                executed = action if perturbation is None else perturbation.executed(action)
+                obs, _, terminated, truncated, info = env.step(executed)
                 if on_step:
                     on_step(n)
                 if terminated or truncated:

@@ -2,7 +2,7 @@
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
-        [--state-only]
+        [--state-only] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
 
 Per scenario it records ``--episodes`` successful demonstrations (~200 frames at 10 Hz) of
 the scripted expert (or you, with ``--teleop keyboard`` in the MuJoCo viewer). Interrupt
@@ -10,7 +10,11 @@ with Ctrl-C at any time: finished episodes are kept, and running the same comman
 resumes, appending only what is missing (progress is kept per object and scenario, so
 several ``--object`` runs into one root make one multi-part dataset). ``--state-only``
 records no wrist video (``observation.state``, ``observation.environment_state`` and
-``action`` only: what the diffusion tracker trains on; ~10x faster). Open the result with
+``action`` only: what the diffusion tracker trains on; ~10x faster).
+``--perturb-rot-deg`` / ``--perturb-pos-mm`` inject DART noise (:mod:`policies.teleop.perturbation`):
+the env executes the expert's target disturbed by a smooth random offset while the recorded
+``action`` stays the expert's, so the demonstrations show how the expert recovers from aim
+errors (what a cloned policy needs closed loop). Open the result with
 ``lerobot-dataset-viz --repo-id local/activepose_tracking --root <root> --episode-index 0``.
 """
 
@@ -23,6 +27,7 @@ import signal
 import sys
 
 from .dataset import TASKS, DemoRecorder
+from .perturbation import ActionPerturbation, PerturbationConfig
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS as SCENARIO_IDS
 
@@ -46,7 +51,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-tries", type=int, default=40, help="per scenario, for the expert's failures")
     ap.add_argument("--teleop", choices=["expert", "keyboard"], default="expert")
     ap.add_argument("--state-only", action="store_true", help="no wrist video (poses and actions only)")
+    ap.add_argument("--perturb-rot-deg", type=float, default=0.0,
+                    help="DART: 1-sigma per axis of the executed aim offset (degrees; 0 = none)")
+    ap.add_argument("--perturb-pos-mm", type=float, default=0.0,
+                    help="DART: 1-sigma per axis of the executed position offset (mm; 0 = none)")
+    ap.add_argument("--perturb-tau", type=float, default=0.8, help="DART: correlation time of the offset (s)")
     args = ap.parse_args(argv)
+    try:
+        perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
+                                         tau_s=args.perturb_tau)
+    except ValueError as e:
+        ap.error(str(e))
+    if perturb_cfg.enabled and args.teleop != "expert":
+        ap.error("--perturb-* disturbs the scripted expert's targets; it cannot be used with --teleop keyboard")
+    perturbation = ActionPerturbation(perturb_cfg) if perturb_cfg.enabled else None
 
     import gymnasium as gym
 
@@ -85,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
                     run_interactive(env, recorder, seed, TASKS[sc])
                     out_saved = True
                 else:
-                    out = recorder.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[sc])
+                    out = recorder.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[sc],
+                                                  perturbation=perturbation)
                     out_saved = out.saved
                     print(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
                           f"({out.frames} frames)", flush=True)

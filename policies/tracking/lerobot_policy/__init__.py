@@ -10,13 +10,16 @@ It is LeRobot's diffusion policy (the same U-Net, epsilon objective and DDIM sam
 changes, both inside the model so that training, ``select_action`` and our receding-horizon
 tracker see exactly the same thing:
 
-* **Translation-relative frames** (:class:`ActivePoseDiffusionConfig`): every position in the
-  observation history and in the action horizon is expressed relative to the *current* flange
-  position ``p_e^t`` (base-frame axes) and divided by ``translation_scale``; rotations stay
-  absolute R6D. The current flange position itself is kept, centred on ``workspace_center``,
-  so that the model still knows where in the arm's reach it is. The policy is thus invariant
-  to where on the table the part is carried -- a base-frame model has to see every region
-  of the workspace in the demonstrations (session 3: 0 % on the parts it was not shown).
+* **Relative frames** (:class:`ActivePoseDiffusionConfig`, ``relative_frame``): every pose in
+  the observation history and in the action horizon is expressed relative to the *current*
+  flange pose and its positions divided by ``translation_scale``: with ``"translation"`` only
+  the position is relative (base-frame axes, absolute R6D); with ``"flange"`` the whole pose is
+  in the current flange frame, so the model sees the part and its own past motion as the wrist
+  camera does. The current flange pose itself is kept absolutely (position centred on
+  ``workspace_center``, R6D), so that the model still knows where in the arm's reach it is.
+  The policy is thus invariant to where on the table the part is carried -- a base-frame
+  model has to see every region of the workspace in the demonstrations (session 3: 0 % on
+  the parts it was not shown).
 * **Execution as in Alg. 2**: ``select_action`` (and so ``lerobot-eval``) executes the *last*
   ``executed_tail`` (``k_h``) poses of the ``K`` predicted ones, time-parameterised from the
   current pose, instead of LeRobot's first ``n_action_steps``.

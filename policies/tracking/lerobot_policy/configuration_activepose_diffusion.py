@@ -20,6 +20,10 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             sampler's clip range [-1, 1].
         workspace_center: where the current flange position is measured from (sensing-base
             frame, metres; the middle of the demonstrations' flange positions).
+        relative_frame: ``"translation"``: positions relative to the current flange position along
+            the base axes, rotations absolute R6D; ``"flange"``: whole poses (positions and
+            rotations) in the current flange frame, so the model sees the part and its own motion
+            as the camera does (the current flange pose itself is given absolutely in both).
         executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
             (must equal ``n_action_steps``, the length of LeRobot's action queue).
 
@@ -53,11 +57,16 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
     translation_scale: float = 0.6
     workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
     executed_tail: int = 5
+    relative_frame: str = "translation"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.translation_scale <= 0:
             raise ValueError(f"translation_scale must be > 0 metres, got {self.translation_scale}")
+        if self.relative_frame not in ("translation", "flange"):
+            raise ValueError(f"relative_frame must be 'translation' (positions relative to the current flange, "
+                             f"base-frame axes, absolute R6D) or 'flange' (whole poses in the current flange "
+                             f"frame), got {self.relative_frame!r}")
         if len(self.workspace_center) != 3:
             raise ValueError(f"workspace_center must be (x, y, z) in metres, got {self.workspace_center}")
         K = self.prediction_horizon

@@ -13,32 +13,73 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from .configuration_activepose_diffusion import ActivePoseDiffusionConfig
 
 
+def r6d_to_matrix_torch(r6d: Tensor) -> Tensor:
+    """``(..., 6)`` R6D (first two columns) -> ``(..., 3, 3)`` rotation by Gram-Schmidt (as
+    :func:`activepose_envs.geometry.r6d_to_matrix`)."""
+    a1, a2 = r6d[..., :3], r6d[..., 3:]
+    b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    a2p = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+    b2 = a2p / a2p.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return torch.stack([b1, b2, torch.cross(b1, b2, dim=-1)], dim=-1)
+
+
+def matrix_to_r6d_torch(R: Tensor) -> Tensor:
+    """``(..., 3, 3)`` rotation -> ``(..., 6)`` R6D ``[c0, c1]``."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
 class ActivePoseDiffusionModel(DiffusionModel):
-    """:class:`DiffusionModel` whose inputs and outputs are positions relative to the current flange."""
+    """:class:`DiffusionModel` whose inputs and outputs are poses relative to the current flange
+    (``config.relative_frame``: its position only, or its whole SE(3) frame)."""
 
     config: ActivePoseDiffusionConfig
 
+    def _reference(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """``(p_ref (B, 3), R_ref (B, 3, 3))``: the current flange position and the rotation of the
+        model's axes (the flange's own for ``relative_frame="flange"``, else the base frame's)."""
+        ref = state[:, -1, :3]
+        if self.config.relative_frame == "flange":
+            R = r6d_to_matrix_torch(state[:, -1, 3:9])
+        else:
+            R = torch.eye(3, dtype=state.dtype, device=state.device).expand(len(state), 3, 3)
+        return ref, R
+
+    def _to_ref(self, x: Tensor, ref: Tensor, R: Tensor) -> Tensor:
+        """Poses ``x`` ``(B, T, >=9)`` (xyz + R6D + extras) expressed in the reference frame and scaled."""
+        out = x.clone()
+        Rt = R.transpose(-1, -2)[:, None]
+        out[..., :3] = (Rt @ (x[..., :3] - ref[:, None])[..., None])[..., 0] / self.config.translation_scale
+        if self.config.relative_frame == "flange":
+            out[..., 3:9] = matrix_to_r6d_torch(Rt @ r6d_to_matrix_torch(x[..., 3:9]))
+        return out
+
+    def from_model_frame(self, x: Tensor, ref: Tensor, R: Tensor) -> Tensor:
+        """Inverse of the action mapping: model-frame poses ``(B, T, 9)`` -> base-frame xyz + R6D."""
+        out = x.clone()
+        out[..., :3] = (R[:, None] @ (x[..., :3] * self.config.translation_scale)[..., None])[..., 0] + ref[:, None]
+        if self.config.relative_frame == "flange":
+            out[..., 3:9] = matrix_to_r6d_torch(R[:, None] @ r6d_to_matrix_torch(x[..., 3:9]))
+        return out
+
     def to_model_frame(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
         """Express ``batch`` (raw poses, ``(B, n_obs, .)`` histories, optional ``(B, horizon, 9)``
-        action) in the model's frame; returns it and the reference positions ``p_e^t`` ``(B, 3)``."""
+        action) in the model's frame; returns it and the reference positions ``p_e^t`` ``(B, 3)``.
+
+        The current flange frame itself (identity in its own frame) is replaced by where it is:
+        its position centred on ``workspace_center`` and scaled, and its absolute R6D."""
         cfg = self.config
         state = batch[OBS_STATE]
-        ref = state[:, -1, :3]
-        s = cfg.translation_scale
+        ref, R = self._reference(state)
         center = torch.as_tensor(cfg.workspace_center, dtype=state.dtype, device=state.device)
         out = dict(batch)
-        st = state.clone()
-        st[:, :, :3] = (state[:, :, :3] - ref[:, None]) / s
-        st[:, -1, :3] = (ref - center) / s
+        st = self._to_ref(state, ref, R)
+        st[:, -1, :3] = (ref - center) / cfg.translation_scale
+        st[:, -1, 3:9] = state[:, -1, 3:9]
         out[OBS_STATE] = st
         if OBS_ENV_STATE in batch:
-            env = batch[OBS_ENV_STATE].clone()
-            env[..., :3] = (env[..., :3] - ref[:, None]) / s
-            out[OBS_ENV_STATE] = env
+            out[OBS_ENV_STATE] = self._to_ref(batch[OBS_ENV_STATE], ref, R)
         if ACTION in batch:
-            act = batch[ACTION].clone()
-            act[..., :3] = (act[..., :3] - ref[:, None]) / s
-            out[ACTION] = act
+            out[ACTION] = self._to_ref(batch[ACTION], ref, R)
         return out, ref
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
@@ -47,13 +88,13 @@ class ActivePoseDiffusionModel(DiffusionModel):
     def sample_future(self, batch: dict[str, Tensor], noise: Tensor | None = None,
                       generator: torch.Generator | None = None) -> Tensor:
         """DDIM-sample the ``K`` future flange poses ``(B, K, 9)`` in the base frame (raw xyz + R6D)."""
-        rel, ref = self.to_model_frame(batch)
+        rel, _ = self.to_model_frame(batch)
+        ref, R = self._reference(batch[OBS_STATE])
         B, n_obs = rel[OBS_STATE].shape[:2]
         cond = self._prepare_global_conditioning(rel)
         sample = self.conditional_sample(B, global_cond=cond, generator=generator, noise=noise)
-        future = sample[:, n_obs - 1:n_obs - 1 + self.config.prediction_horizon].clone()
-        future[..., :3] = future[..., :3] * self.config.translation_scale + ref[:, None]
-        return future
+        future = sample[:, n_obs - 1:n_obs - 1 + self.config.prediction_horizon]
+        return self.from_model_frame(future, ref, R)
 
     def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """The ``k_h`` flange targets of Alg. 2 ``(B, k_h, 9)``: the last ``k_h`` sampled poses,
