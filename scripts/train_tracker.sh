@@ -3,14 +3,17 @@
 #
 #   scripts/train_tracker.sh [OUTPUT_DIR] [STEPS] [DATASET_ROOT] [extra lerobot-train args...]
 #
-# DATASET_ROOT is a state-only copy of the recorded demonstrations (the wrist video feature
+# DATASET_ROOT holds state-only demonstrations, recorded with --state-only (and, for a tracker that
+# recovers from its own errors, with DART noise: policies.teleop.record --perturb-rot-deg 4
+# --perturb-pos-mm 15), or a state-only copy of recorded ones (the wrist video feature
 # removed with lerobot's own tool, so the policy is conditioned on poses only, as in the paper):
 #   lerobot-edit-dataset --repo_id local/activepose_tracking --root data/activepose_tracking \
 #     --new_repo_id local/activepose_tracking_state --new_root data/activepose_tracking_state \
 #     --operation.type remove_feature --operation.feature_names "['observation.images.wrist']"
 #
 # Policy: the activepose_diffusion plugin (policies/tracking/lerobot_policy: LeRobot's diffusion
-# policy with positions relative to the current flange, and Alg. 2's last-k_h execution), its
+# policy with every pose expressed in the current flange frame, --policy.relative_frame=flange,
+# and Alg. 2's last-k_h execution), its
 # defaults the paper's: H = n_obs_steps = 5 frames of (observation.state = bTe,
 # observation.environment_state = bTo + validity), both xyz + R6D; LeRobot's action horizon
 # starts at the oldest observed frame, so K = 10 future poses need horizon = (H - 1) + K = 14,
@@ -29,7 +32,7 @@ LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
 exec "$LEROBOT_TRAIN" \
   --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
   --policy.discover_packages_path=policies.tracking.lerobot_policy \
-  --policy.type=activepose_diffusion --policy.device=cpu --policy.push_to_hub=false \
+  --policy.type=activepose_diffusion --policy.relative_frame=flange --policy.device=cpu --policy.push_to_hub=false \
   --use_policy_training_preset=false \
   --optimizer.type=adamw --optimizer.lr=3e-4 --optimizer.weight_decay=1e-6 --optimizer.grad_clip_norm=10 \
   --scheduler.type=diffuser --scheduler.name=cosine --scheduler.num_warmup_steps=200 \

@@ -38,7 +38,7 @@ def _history(rng: np.random.Generator, offset=np.zeros(3), n: int = 5) -> tuple[
 
 
 def test_model_frame_is_invariant_to_where_the_scene_is_except_the_current_flange_position():
-    policy = _policy()
+    policy = _policy(relative_frame="translation")
     rng = np.random.default_rng(0)
     s0, e0 = _history(rng)
     s1, e1 = _history(np.random.default_rng(0), offset=np.array([0.12, -0.05, 0.03]))
@@ -58,7 +58,7 @@ def test_model_frame_is_invariant_to_where_the_scene_is_except_the_current_flang
 
 
 def test_sampled_future_is_in_the_base_frame_and_select_action_executes_its_tail():
-    policy = _policy()
+    policy = _policy(relative_frame="translation")
     pre, post = make_pre_post_processors(policy.config, dataset_stats=None)
     s, e = _history(np.random.default_rng(1))
     noise = torch.randn(1, policy.config.horizon, 9, generator=torch.Generator().manual_seed(3))

@@ -179,11 +179,9 @@ def test_n_samples_averages_horizons_denoised_in_one_batch():
 
 
 @_NO_CKPT
-@pytest.mark.xfail(strict=True, reason="the shipped checkpoint is trained for 9.4 epochs on CPU (paper: 2,000) and "
-                   "loses the part on this held-out motion after 36 steps (13.8 % SR on the linear scenario); see "
-                   "benchmarks/results/tracking.md. Remove this marker when a better-trained checkpoint ships "
-                   "(strict: an unexpected pass fails).")
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
+    """A held-out linear motion the shipped checkpoint tracks for all 200 steps (it does so in
+    34 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""
     from policies.tracking.demo import run_tracking_demo
 
     out = run_tracking_demo(scenario="linear", object="flange", seed=10_000, verbose=False)  # held-out motion
