@@ -111,7 +111,7 @@ class DemoRecorder:
 
     def record_episode(self, env, policy, seed: int, task: str,
                        keep_failed: bool = False, on_step: Callable[[int], None] | None = None,
-                       perturbation: "ActionPerturbation | None" = None) -> EpisodeOutcome:
+                       perturbation: ActionPerturbation | None = None) -> EpisodeOutcome:
         """Run one episode of ``policy`` in ``env`` (``obs_type="pixels_state"``) and save it.
 
         Failed episodes (pose-loss) are discarded unless ``keep_failed``. With ``perturbation``

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from activepose_envs.envs.tracking import TrackingConfig
 from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, vec9_to_pose
 
 
@@ -35,7 +36,7 @@ class PerturbationConfig:
     rot_deg: float = 4.0
     pos_m: float = 0.015
     tau_s: float = 0.8
-    dt_s: float = 0.1  # control period of the env
+    dt_s: float = 1.0 / TrackingConfig.control_hz  # the tracking envs' control period
 
     def __post_init__(self) -> None:
         for name in ("rot_deg", "pos_m"):
@@ -82,9 +83,7 @@ class ActionPerturbation:
     @property
     def offset(self) -> NDArray[np.float64]:
         """The current offset ``T_offset`` (4x4, flange frame)."""
-        ang = float(np.linalg.norm(self._w))
-        R = axis_angle_to_matrix(self._w, ang) if ang > 1e-12 else np.eye(3)
-        return make_pose(R, self._p)
+        return make_pose(axis_angle_to_matrix(self._w, float(np.linalg.norm(self._w))), self._p)
 
     def executed(self, action: NDArray) -> NDArray[np.float64]:
         """The disturbed target for this step (the offset then moves on by one period)."""

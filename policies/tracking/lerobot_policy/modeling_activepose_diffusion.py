@@ -67,6 +67,11 @@ class ActivePoseDiffusionModel(DiffusionModel):
 
         The current flange frame itself (identity in its own frame) is replaced by where it is:
         its position centred on ``workspace_center`` and scaled, and its absolute R6D."""
+        out, ref, _ = self._in_model_frame(batch)
+        return out, ref
+
+    def _in_model_frame(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """:meth:`to_model_frame` plus the reference axes ``R_ref`` ``(B, 3, 3)``."""
         cfg = self.config
         state = batch[OBS_STATE]
         ref, R = self._reference(state)
@@ -80,7 +85,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
             out[OBS_ENV_STATE] = self._to_ref(batch[OBS_ENV_STATE], ref, R)
         if ACTION in batch:
             out[ACTION] = self._to_ref(batch[ACTION], ref, R)
-        return out, ref
+        return out, ref, R
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
         return super().compute_loss(self.to_model_frame(batch)[0])
@@ -88,8 +93,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
     def sample_future(self, batch: dict[str, Tensor], noise: Tensor | None = None,
                       generator: torch.Generator | None = None) -> Tensor:
         """DDIM-sample the ``K`` future flange poses ``(B, K, 9)`` in the base frame (raw xyz + R6D)."""
-        rel, _ = self.to_model_frame(batch)
-        ref, R = self._reference(batch[OBS_STATE])
+        rel, ref, R = self._in_model_frame(batch)
         B, n_obs = rel[OBS_STATE].shape[:2]
         cond = self._prepare_global_conditioning(rel)
         sample = self.conditional_sample(B, global_cond=cond, generator=generator, noise=noise)
