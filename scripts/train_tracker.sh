@@ -20,6 +20,8 @@
 # which the one-level U-Net (down_dims=[128], downsampling factor 2) accepts. Epsilon-prediction
 # MSE (Eq. 5), 100 training timesteps, DDIM with 10 steps at inference. Positions are scaled by the
 # model (relative ones cannot use the dataset's absolute min/max), R6D is in [-1, 1] already.
+# The checkpoint's weights are an exponential moving average of the trained ones (--policy.use_ema,
+# on by default; Diffusion Policy's warm-up, power 0.75, max decay 0.9999).
 # Optimiser: AdamW, batch 40, lr 3e-4 (paper); the paper trains 2,000 epochs, far beyond these
 # 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
 set -euo pipefail

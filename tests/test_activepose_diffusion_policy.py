@@ -138,3 +138,36 @@ def test_config_rejects_an_action_queue_that_is_not_the_executed_tail():
         ActivePoseDiffusionConfig(translation_scale=0.0)
     with pytest.raises(ValueError, match="relative_frame"):
         ActivePoseDiffusionConfig(relative_frame="camera")
+    with pytest.raises(ValueError, match="ema_max_decay"):
+        ActivePoseDiffusionConfig(ema_max_decay=1.0)
+
+
+def test_training_keeps_a_weight_average_and_the_checkpoint_holds_it(tmp_path):
+    """What lerobot-train does per step (optimiser step, then policy.update()) and at a checkpoint
+    (save_pretrained): the saved weights are the warmed-up moving average, the live ones untouched."""
+    policy = _policy(relative_frame="flange").train()
+    params = list(policy.diffusion.parameters())
+    start = [p.detach().clone() for p in params]
+    opt = torch.optim.SGD(params, lr=1.0)
+    steps = []
+    for k in range(3):  # deterministic "gradient steps": every weight moves by +1
+        opt.zero_grad()
+        for p in params:
+            p.grad = -torch.ones_like(p)
+        opt.step()
+        policy.update()
+        steps.append([p.detach().clone() for p in params])
+    # diffusers' warm-up: decay 0 at the first update (a copy), then 1 - (1 + s) ** -0.75, s = 1, 2
+    d1, d2 = 1 - 2 ** -0.75, 1 - 3 ** -0.75
+    avg = lambda i: d2 * (d1 * steps[0][i] + (1 - d1) * steps[1][i]) + (1 - d2) * steps[2][i]  # noqa: E731
+    policy.save_pretrained(tmp_path)
+    for i, p in enumerate(params):  # training goes on from its own weights
+        torch.testing.assert_close(p.detach(), start[i] + 3)
+    loaded = type(policy).from_pretrained(tmp_path)
+    for i, p in enumerate(loaded.diffusion.parameters()):
+        torch.testing.assert_close(p.detach(), avg(i))
+    assert loaded.ema is None  # an inference load has no average of its own
+    # use_ema=False saves the raw weights
+    raw = _policy(relative_frame="flange", use_ema=False)
+    raw.update()
+    assert raw.ema is None

@@ -23,6 +23,12 @@ tracker see exactly the same thing:
 * **Execution as in Alg. 2**: ``select_action`` (and so ``lerobot-eval``) executes the *last*
   ``executed_tail`` (``k_h``) poses of the ``K`` predicted ones, time-parameterised from the
   current pose, instead of LeRobot's first ``n_action_steps``.
+
+And one addition to training: an exponential moving average of the weights (``use_ema``, on by
+default, diffusers' ``EMAModel`` with Diffusion Policy's warm-up), updated by ``lerobot-train``'s
+``policy.update()`` hook after each optimiser step and saved as the checkpoint's weights.
+LeRobot's diffusion policy keeps no such average, and its checkpoints taken mid-cosine differ
+widely in closed loop (session 6: 16 / 0 / 15 of 40 quick trials at 3k / 6k / 9k steps).
 """
 
 from .configuration_activepose_diffusion import ActivePoseDiffusionConfig

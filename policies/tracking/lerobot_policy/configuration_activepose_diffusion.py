@@ -26,6 +26,12 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             as the camera does (the current flange pose itself is given absolutely in both).
         executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
             (must equal ``n_action_steps``, the length of LeRobot's action queue).
+        use_ema: keep an exponential moving average of the weights while training (as the
+            original Diffusion Policy does; LeRobot's diffusion policy keeps none) and save *it*
+            as the checkpoint's weights. Only training is affected: a checkpoint loads and acts
+            the same either way (resuming a run starts from the averaged weights).
+        ema_power, ema_max_decay: the average's warm-up, ``decay = min(ema_max_decay,
+            1 - (1 + step) ** -ema_power)`` (Diffusion Policy's 0.75 and 0.9999: ~0.999 at 10k steps).
 
     Normalisation: positions are scaled by the model itself (relative positions cannot use the
     dataset's absolute min/max); R6D entries are in [-1, 1] and the validity flag in {0, 1}
@@ -58,6 +64,9 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
     workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
     executed_tail: int = 5
     relative_frame: str = "translation"
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -67,6 +76,9 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             raise ValueError(f"relative_frame must be 'translation' (positions relative to the current flange, "
                              f"base-frame axes, absolute R6D) or 'flange' (whole poses in the current flange "
                              f"frame), got {self.relative_frame!r}")
+        if not 0.0 < self.ema_power <= 1.0 or not 0.0 <= self.ema_max_decay < 1.0:
+            raise ValueError(f"EMA warm-up needs 0 < ema_power <= 1 and 0 <= ema_max_decay < 1, got "
+                             f"ema_power={self.ema_power}, ema_max_decay={self.ema_max_decay}")
         if len(self.workspace_center) != 3:
             raise ValueError(f"workspace_center must be (x, y, z) in metres, got {self.workspace_center}")
         K = self.prediction_horizon

@@ -3,8 +3,11 @@ executed as the paper's receding-horizon tracker (see the package docstring)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
+from diffusers.training_utils import EMAModel
 from torch import Tensor
 
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel, DiffusionPolicy
@@ -122,3 +125,36 @@ class ActivePoseDiffusionPolicy(DiffusionPolicy):
     def __init__(self, config: ActivePoseDiffusionConfig, **kwargs):
         super().__init__(config, **kwargs)
         self.diffusion = ActivePoseDiffusionModel(config)
+        # diffusers' EMAModel (the one Diffusion Policy uses), created by the first update(): a
+        # plain attribute, not a submodule, so it is neither optimised nor in state_dict()
+        self._ema: EMAModel | None = None
+
+    @property
+    def ema(self) -> EMAModel | None:
+        """The moving average of the weights (``None`` before the first training step or with
+        ``use_ema=False``)."""
+        return self._ema
+
+    def update(self) -> None:
+        """Called by ``lerobot-train`` after every optimiser step: updates the weight average."""
+        if not self.config.use_ema:
+            return
+        if self._ema is None:
+            self._ema = EMAModel(self.diffusion.parameters(), decay=self.config.ema_max_decay,
+                                 use_ema_warmup=True, power=self.config.ema_power)
+        self._ema.step(self.diffusion.parameters())
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Saves the averaged weights when there is an average (the raw ones otherwise)."""
+        if self._ema is None:
+            return super()._save_pretrained(save_directory, state_dict=state_dict)
+        if state_dict is not None:
+            raise ValueError("a pre-gathered state dict (FSDP) cannot carry the weight average: train with "
+                             "--policy.use_ema=false")
+        params = list(self.diffusion.parameters())
+        self._ema.store(params)
+        self._ema.copy_to(params)
+        try:
+            super()._save_pretrained(save_directory)
+        finally:
+            self._ema.restore(params)
