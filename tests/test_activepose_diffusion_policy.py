@@ -150,7 +150,7 @@ def test_training_keeps_a_weight_average_and_the_checkpoint_holds_it(tmp_path):
     start = [p.detach().clone() for p in params]
     opt = torch.optim.SGD(params, lr=1.0)
     steps = []
-    for k in range(3):  # deterministic "gradient steps": every weight moves by +1
+    for _ in range(3):  # deterministic "gradient steps": every weight moves by +1
         opt.zero_grad()
         for p in params:
             p.grad = -torch.ones_like(p)
@@ -167,7 +167,7 @@ def test_training_keeps_a_weight_average_and_the_checkpoint_holds_it(tmp_path):
     for i, p in enumerate(loaded.diffusion.parameters()):
         torch.testing.assert_close(p.detach(), avg(i))
     assert loaded.ema is None  # an inference load has no average of its own
-    # use_ema=False saves the raw weights
+    # use_ema=False keeps no average (so the raw weights are what save_pretrained writes)
     raw = _policy(relative_frame="flange", use_ema=False)
     raw.update()
     assert raw.ema is None
