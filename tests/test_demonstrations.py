@@ -206,3 +206,69 @@ def test_perturbed_recording_stores_the_experts_targets_not_the_executed_ones(tm
     env.close()
     with pytest.raises(SystemExit):  # argparse error naming the flag
         record.main(["--root", str(tmp_path / "bad"), "--state-only", "--perturb-rot-deg", "-1"])
+
+
+def test_dagger_recording_executes_the_learner_and_stores_the_experts_labels(tmp_path):
+    """DAgger: the learner's target is executed while it keeps the part, the expert's when it
+    takes over (for hold_steps), and the dataset always stores the expert's label."""
+    from policies.teleop import record
+    from policies.teleop.dagger import DAggerExecutor, TakeoverConfig, takeover_reason
+    from policies.tracking import DiffusionTracker
+
+    env = gym.make("ActivePose/TrackLinear-v0", config=SHORT)
+    learner = DiffusionTracker()
+    sent: list[np.ndarray] = []
+    step = env.step
+
+    def spy(action):
+        sent.append(np.asarray(action, dtype=float))
+        return step(action)
+
+    env.step = spy
+
+    def run(config: TakeoverConfig, name: str):
+        sent.clear()
+        expert = ScriptedExpert(env, seed=3)
+        labels: list[np.ndarray] = []
+        act = expert.act
+        expert.act = lambda obs: labels.append(np.asarray(act(obs), dtype=float)) or labels[-1]
+        executor = DAggerExecutor(learner, expert, config)
+        rec = DemoRecorder(tmp_path / name, f"local/{name}", image_size=None)
+        out = rec.record_episode(env, expert, seed=3, task=TASKS["linear"], keep_failed=True, executor=executor)
+        rec.finalize()
+        ds = LeRobotDataset(f"local/{name}", root=tmp_path / name)
+        stored = np.stack([ds[i]["action"].numpy() for i in range(ds.num_frames)])
+        np.testing.assert_allclose(stored, np.stack(labels), atol=1e-6)  # float32 storage
+        return out, executor.stats, np.stack(sent), np.stack(labels)
+
+    # Generous limits: the learner drives every step of the easy start (its targets are executed).
+    out, stats, sent_l, labels_l = run(TakeoverConfig(max_distance_error=1.0, max_off_axis_deg=90, min_visible=0.0),
+                                       "learner")
+    assert out.saved and out.frames == 12
+    assert stats.learner_steps == 12 and stats.expert_steps == 0 and stats.takeovers == 0
+    assert np.abs(sent_l - labels_l).max() > 1e-4  # the learner's targets are not the expert's
+    # A limit the camera always violates: the expert takes over at once and keeps control for
+    # hold_steps, then the check runs again (and takes over again).
+    out, stats, sent_e, labels_e = run(TakeoverConfig(max_distance_error=1e-6, hold_steps=5), "expert")
+    assert stats.expert_steps == 12 and stats.takeovers == 3 and stats.reasons == {"distance": 3}
+    np.testing.assert_allclose(sent_e, labels_e)
+    env.close()
+
+    # The take-over rule reads the state: a camera 0.1 m further back is a distance violation.
+    e2 = gym.make("ActivePose/TrackLinear-v0", config=SHORT)
+    obs, info = e2.reset(seed=3)
+    cfg = TakeoverConfig()
+    assert takeover_reason(obs, info, cfg) == ""
+    assert takeover_reason(obs, {**info, "pose_valid": False}, cfg) == "invalid"
+    assert takeover_reason(obs, {**info, "visible_fraction": 0.2}, cfg) == "hidden"
+    from activepose_envs.geometry import make_pose, pose_to_vec9, vec9_to_pose
+    from policies.tracking.base import T_E_C
+
+    T_be = vec9_to_pose(obs["agent_pos"])
+    back = pose_to_vec9(T_be @ T_E_C @ make_pose(np.eye(3), [0.0, 0.0, -0.1]) @ np.linalg.inv(T_E_C))
+    assert takeover_reason({**obs, "agent_pos": back}, info, cfg) == "distance"
+    e2.close()
+    with pytest.raises(ValueError, match="hold_steps"):
+        TakeoverConfig(hold_steps=0)
+    with pytest.raises(SystemExit):  # DAgger and DART together are refused by the command
+        record.main(["--root", str(tmp_path / "bad"), "--state-only", "--dagger", "x", "--perturb-rot-deg", "2"])

@@ -15,11 +15,14 @@ from __future__ import annotations
 import os
 import pathlib
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from .perturbation import ActionPerturbation
+
+if TYPE_CHECKING:
+    from .dagger import DAggerExecutor
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -111,13 +114,19 @@ class DemoRecorder:
 
     def record_episode(self, env, policy, seed: int, task: str,
                        keep_failed: bool = False, on_step: Callable[[int], None] | None = None,
-                       perturbation: ActionPerturbation | None = None) -> EpisodeOutcome:
+                       perturbation: ActionPerturbation | None = None,
+                       executor: DAggerExecutor | None = None) -> EpisodeOutcome:
         """Run one episode of ``policy`` in ``env`` (``obs_type="pixels_state"``) and save it.
 
         Failed episodes (pose-loss) are discarded unless ``keep_failed``. With ``perturbation``
         (DART, :mod:`policies.teleop.perturbation`) the env executes the policy's target
-        disturbed by it, while the recorded ``action`` is the policy's own target.
+        disturbed by it, while the recorded ``action`` is the policy's own target. With ``executor``
+        (DAgger, :mod:`policies.teleop.dagger`; ``policy`` is then the expert that labels) the env
+        executes what the executor chooses (the learner's target, or the expert's when it takes
+        over) and the recorded ``action`` is ``policy``'s label for the visited state.
         """
+        if perturbation is not None and executor is not None:
+            raise ValueError("use either a DART perturbation or a DAgger executor, not both")
         obs, info = env.reset(seed=seed)
         if perturbation is not None:
             perturbation.reset(seed)
@@ -125,6 +134,8 @@ class DemoRecorder:
             raise ValueError("record with obs_type='pixels_state' so the wrist images are stored "
                              "(or create the recorder with image_size=None for a state-only dataset)")
         policy.reset(obs, info)
+        if executor is not None:
+            executor.reset(obs, info, seed)
         n = 0
         try:
             while True:
@@ -139,7 +150,12 @@ class DemoRecorder:
                     frame["observation.images.wrist"] = obs["pixels"]["wrist"]
                 self.dataset.add_frame(frame)
                 n += 1
-                executed = action if perturbation is None else perturbation.executed(action)
+                if executor is not None:
+                    executed = executor.executed(action, obs, info)
+                elif perturbation is not None:
+                    executed = perturbation.executed(action)
+                else:
+                    executed = action
                 obs, _, terminated, truncated, info = env.step(executed)
                 if on_step:
                     on_step(n)

@@ -3,6 +3,8 @@
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
         [--state-only] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
+        [--dagger CHECKPOINT [--takeover-visible 0.5] [--takeover-distance-mm 60]
+         [--takeover-off-axis-deg 15] [--takeover-hold 10]]
 
 Per scenario it records ``--episodes`` successful demonstrations (~200 frames at 10 Hz) of
 the scripted expert (or you, with ``--teleop keyboard`` in the MuJoCo viewer). Interrupt
@@ -14,7 +16,11 @@ records no wrist video (``observation.state``, ``observation.environment_state``
 ``--perturb-rot-deg`` / ``--perturb-pos-mm`` inject DART noise (:mod:`policies.teleop.perturbation`):
 the env executes the expert's target disturbed by a smooth random offset while the recorded
 ``action`` stays the expert's, so the demonstrations show how the expert recovers from aim
-errors (what a cloned policy needs closed loop). Open the result with
+errors (what a cloned policy needs closed loop). ``--dagger CHECKPOINT`` records on the
+learner's own states instead (:mod:`policies.teleop.dagger`): the trained tracker drives, the
+expert labels every frame and takes over for ``--takeover-hold`` steps when the learner is
+about to lose the part; every episode is kept (its labels are valid up to a pose-loss).
+Open the result with
 ``lerobot-dataset-viz --repo-id local/activepose_tracking --root <root> --episode-index 0``.
 """
 
@@ -56,6 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--perturb-pos-mm", type=float, default=0.0,
                     help="DART: 1-sigma per axis of the executed position offset (mm; 0 = none)")
     ap.add_argument("--perturb-tau", type=float, default=0.8, help="DART: correlation time of the offset (s)")
+    ap.add_argument("--dagger", type=pathlib.Path, default=None, metavar="CHECKPOINT",
+                    help="DAgger: this trained tracker (a pretrained_model folder) drives, the expert labels")
+    ap.add_argument("--takeover-visible", type=float, default=0.5,
+                    help="DAgger: the expert takes over below this visible fraction of the part")
+    ap.add_argument("--takeover-distance-mm", type=float, default=60.0,
+                    help="DAgger: ... or when the viewing distance is this far from the expert's standoff")
+    ap.add_argument("--takeover-off-axis-deg", type=float, default=15.0,
+                    help="DAgger: ... or when the part is this far off the optical axis")
+    ap.add_argument("--takeover-hold", type=int, default=10, help="DAgger: steps the expert keeps control")
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
@@ -65,6 +80,22 @@ def main(argv: list[str] | None = None) -> int:
     if perturb_cfg.enabled and args.teleop != "expert":
         ap.error("--perturb-* disturbs the scripted expert's targets; it cannot be used with --teleop keyboard")
     perturbation = ActionPerturbation(perturb_cfg) if perturb_cfg.enabled else None
+    takeover = None
+    if args.dagger is not None:
+        from .dagger import TakeoverConfig
+
+        if perturbation is not None or args.teleop != "expert":
+            ap.error("--dagger runs the learner with the scripted expert as labeller; it cannot be combined "
+                     "with --perturb-* or --teleop keyboard")
+        try:
+            from policies.tracking import ExpertConfig
+
+            takeover = TakeoverConfig(min_visible=args.takeover_visible,
+                                      max_distance_error=args.takeover_distance_mm / 1000.0,
+                                      max_off_axis_deg=args.takeover_off_axis_deg, hold_steps=args.takeover_hold,
+                                      standoff=ExpertConfig().standoff)
+        except ValueError as e:
+            ap.error(str(e))
 
     import gymnasium as gym
 
@@ -75,6 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(scenarios) - set(SCENARIO_IDS)
     if unknown:
         ap.error(f"unknown scenarios {sorted(unknown)}; choose from {sorted(SCENARIO_IDS)}")
+    learner = None
+    if takeover is not None:
+        from policies.tracking import DiffusionTracker
+
+        try:
+            learner = DiffusionTracker(args.dagger, seed=args.seed)
+        except (FileNotFoundError, ValueError) as e:
+            ap.error(f"--dagger: {e}")
     try:
         recorder = DemoRecorder(args.root, args.repo_id, image_size=None if args.state_only else (224, 224))
     except (ValueError, FileExistsError) as e:
@@ -102,6 +141,18 @@ def main(argv: list[str] | None = None) -> int:
 
                     run_interactive(env, recorder, seed, TASKS[sc])
                     out_saved = True
+                elif learner is not None:
+                    from .dagger import DAggerExecutor
+
+                    expert = ScriptedExpert(env, seed=seed)
+                    executor = DAggerExecutor(learner, expert, takeover)
+                    out = recorder.record_episode(env, expert, seed=seed, task=TASKS[sc], keep_failed=True,
+                                                  executor=executor)
+                    out_saved = out.saved
+                    st = executor.stats
+                    print(f"{args.object} {sc}: seed {seed}: saved ({out.frames} frames, "
+                          f"{'success' if out.success else 'pose-loss'}; expert drove {100 * st.expert_fraction:.0f} %, "
+                          f"{st.takeovers} take-overs {st.reasons})", flush=True)
                 else:
                     out = recorder.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[sc],
                                                   perturbation=perturbation)

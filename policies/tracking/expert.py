@@ -61,6 +61,7 @@ class ScriptedExpert:
         self.rng = np.random.default_rng(seed)
         self._dir: NDArray | None = None
         self._k = 0
+        self._resync = False
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         e = self.env
@@ -69,6 +70,15 @@ class ScriptedExpert:
         d = cam - p
         self._dir = d / np.linalg.norm(d)
         self._k = 0
+        self._resync = False
+
+    def follow_camera(self) -> None:
+        """Take the camera's *current* viewing direction as the expert's own at the next ``act``.
+
+        The expert keeps an intended viewing direction between steps; when another policy has
+        driven the camera (DAgger, :mod:`policies.teleop.dagger`), its label must correct from
+        where the camera is, not steer back to a direction the driving policy never saw."""
+        self._resync = True
 
     def _future_object(self, dt_ahead: float) -> NDArray:
         e = self.env
@@ -106,6 +116,10 @@ class ScriptedExpert:
         e = self.env
         cfg = self.config
         p_now = e.data.xpos[e.ids.object_body].copy()
+        if self._resync:
+            d = e.T_world_cam("wrist")[:3, 3] - p_now
+            self._dir = d / max(float(np.linalg.norm(d)), 1e-9)
+            self._resync = False
         p_fut = self._future_object(cfg.lookahead)
         p_look = 0.5 * (p_now + p_fut)
         T_wc = e.T_world_cam("wrist")
