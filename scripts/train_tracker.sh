@@ -24,6 +24,11 @@
 # on by default; Diffusion Policy's warm-up, power 0.75, max decay 0.9999).
 # Optimiser: AdamW, batch 40, lr 3e-4 (paper); the paper trains 2,000 epochs, far beyond these
 # 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
+#
+# INIT_FROM=<pretrained_model folder> starts from that checkpoint's weights instead of random ones
+# (--policy.pretrained_path; the policy config is built from these arguments as for a fresh run,
+# so the checkpoint must have the same architecture): how a DAgger round (policies.teleop.record
+# --dagger) continues from the learner that drove the recording.
 set -euo pipefail
 OUT=${1:-outputs/train/diffusion_tracker}
 STEPS=${2:-2000}
@@ -31,10 +36,16 @@ ROOT=${3:-data/activepose_tracking_state}
 shift $(( $# < 3 ? $# : 3 ))
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
+POLICY=(--policy.type=activepose_diffusion --policy.relative_frame=flange)
+if [[ -n "${INIT_FROM:-}" ]]; then
+  [[ -f "$INIT_FROM/config.json" && -f "$INIT_FROM/model.safetensors" ]] || {
+    echo "INIT_FROM=$INIT_FROM is not a pretrained_model folder (config.json + model.safetensors)" >&2; exit 2; }
+  POLICY+=(--policy.pretrained_path="$INIT_FROM")
+fi
 exec "$LEROBOT_TRAIN" \
   --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
   --policy.discover_packages_path=policies.tracking.lerobot_policy \
-  --policy.type=activepose_diffusion --policy.relative_frame=flange --policy.device=cpu --policy.push_to_hub=false \
+  "${POLICY[@]}" --policy.device=cpu --policy.push_to_hub=false \
   --use_policy_training_preset=false \
   --optimizer.type=adamw --optimizer.lr=3e-4 --optimizer.weight_decay=1e-6 --optimizer.grad_clip_norm=10 \
   --scheduler.type=diffuser --scheduler.name=cosine --scheduler.num_warmup_steps=200 \

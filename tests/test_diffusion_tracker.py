@@ -128,6 +128,22 @@ def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(t
     assert res.returncode == 0, res.stderr[-3000:]
     metrics = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert metrics["overall"]["n_episodes"] == 1
+    # INIT_FROM continues from that checkpoint (a DAgger round): with a negligible learning rate
+    # the new weights are the old ones (a fresh start would be a new random draw).
+    from safetensors.torch import load_file
+
+    out2 = tmp_path / "finetune"
+    res = subprocess.run([str(REPO / "scripts" / "train_tracker.sh"), str(out2), "1", str(root),
+                          "--batch_size=4", "--num_workers=0", "--optimizer.lr=1e-12", "--seed=7"], cwd=REPO,
+                         env={**envvars, "INIT_FROM": str(ckpt)}, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    before = load_file(ckpt / "model.safetensors")
+    after = load_file(out2 / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    assert before.keys() == after.keys()
+    assert max(float((before[k] - after[k]).abs().max()) for k in before) < 1e-6
+    res = subprocess.run([str(REPO / "scripts" / "train_tracker.sh"), str(tmp_path / "bad"), "1", str(root)],
+                         cwd=REPO, env={**envvars, "INIT_FROM": str(tmp_path)}, capture_output=True, text=True)
+    assert res.returncode == 2 and "not a pretrained_model folder" in res.stderr
 
 
 _NO_CKPT = pytest.mark.skipif(not (DEFAULT_CHECKPOINT / "model.safetensors").is_file(), reason="no shipped checkpoint")
