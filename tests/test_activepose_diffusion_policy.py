@@ -171,3 +171,34 @@ def test_training_keeps_a_weight_average_and_the_checkpoint_holds_it(tmp_path):
     raw = _policy(relative_frame="flange", use_ema=False)
     raw.update()
     assert raw.ema is None
+
+
+def test_action_scales_spread_the_horizon_over_the_sampler_range_and_map_back_exactly():
+    """action_translation_scale / action_rotation_scale: the action horizon (targets within a few
+    cm and degrees of the flange) fills much more of the sampler's [-1, 1] range than with the
+    legacy scale, round-trips exactly, and a sampled horizon is the raw sample mapped back."""
+    legacy = _policy(relative_frame="flange")
+    scaled = _policy(relative_frame="flange", action_translation_scale=0.15, action_rotation_scale=0.5)
+    s, e = _history(np.random.default_rng(5))
+    a = torch.cat([s, s + 0.01 * torch.randn_like(s), s[:, :4]], dim=1)
+    m_l, _ = legacy.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
+    m_s, ref = scaled.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
+    torch.testing.assert_close(m_l[ENV], m_s[ENV])  # observations are scaled as before
+    torch.testing.assert_close(m_s[ACTION][..., :3], m_l[ACTION][..., :3] * 4.0, atol=1e-5, rtol=1e-5)
+    dev_l = (m_l[ACTION][..., 3:9] - torch.tensor([1.0, 0, 0, 0, 1.0, 0])).abs().max()
+    torch.testing.assert_close(m_s[ACTION][..., 3:9].abs().max(), dev_l * 2.0, atol=1e-5, rtol=1e-4)
+    _, R = scaled.diffusion._reference(s)
+    back = scaled.diffusion.from_model_frame(m_s[ACTION], ref, R)
+    np.testing.assert_allclose(vec9_to_pose(back.double().numpy()), vec9_to_pose(a.double().numpy()), atol=1e-5)
+    noise = torch.randn(1, scaled.config.horizon, 9, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        future = scaled.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
+        cond = scaled.diffusion._prepare_global_conditioning(m_s)
+        raw = scaled.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14].double().numpy()
+    r6d = raw[0, :, 3:] * 0.5 + np.array([1.0, 0, 0, 0, 1.0, 0])
+    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(np.c_[raw[0, :, :3] * 0.15, r6d])
+    np.testing.assert_allclose(vec9_to_pose(future[0].double().numpy()), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="relative_frame='flange'"):
+        _policy(action_rotation_scale=0.5)
+    with pytest.raises(ValueError, match="action_translation_scale"):
+        _policy(relative_frame="flange", action_translation_scale=0.0)

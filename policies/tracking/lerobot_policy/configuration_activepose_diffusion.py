@@ -18,6 +18,15 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             relative to the current flange stay within about +-0.5 m over a horizon (the expert
             moves <= 3.5 cm per step), so 0.6 keeps the action horizon inside the diffusion
             sampler's clip range [-1, 1].
+        action_translation_scale: metres per unit of the *action* positions (relative to the
+            current flange). ``None``: ``translation_scale`` (checkpoints made before it existed).
+            Those positions are small (median ~1 cm, 99th percentile ~0.1 m, max ~0.17 m in the
+            demonstrations), so at 0.6 m per unit they use ~2 % of the sampler's [-1, 1] range
+            and a model error of 0.03 units is 18 mm; 0.15 spreads them over the range, as
+            Diffusion Policy's min/max action normalisation does.
+        action_rotation_scale: with ``relative_frame="flange"``, the action's R6D is given as its
+            deviation from the identity divided by this (``None``: 1, R6D as is). The flange turns
+            by a few degrees over a horizon, so its R6D differs from the identity's by ~0.05.
         workspace_center: where the current flange position is measured from (sensing-base
             frame, metres; the middle of the demonstrations' flange positions).
         relative_frame: ``"translation"``: positions relative to the current flange position along
@@ -61,6 +70,8 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         }
     )
     translation_scale: float = 0.6
+    action_translation_scale: float | None = None
+    action_rotation_scale: float | None = None
     workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
     executed_tail: int = 5
     relative_frame: str = "translation"
@@ -72,6 +83,13 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         super().__post_init__()
         if self.translation_scale <= 0:
             raise ValueError(f"translation_scale must be > 0 metres, got {self.translation_scale}")
+        for name in ("action_translation_scale", "action_rotation_scale"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be > 0 (or None for the legacy scaling), got {v}")
+        if self.action_rotation_scale is not None and self.relative_frame != "flange":
+            raise ValueError("action_rotation_scale scales the action's rotation relative to the current flange: "
+                             "it needs relative_frame='flange'")
         if self.relative_frame not in ("translation", "flange"):
             raise ValueError(f"relative_frame must be 'translation' (positions relative to the current flange, "
                              f"base-frame axes, absolute R6D) or 'flange' (whole poses in the current flange "
@@ -89,6 +107,11 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         if self.n_action_steps != self.executed_tail:
             raise ValueError(f"n_action_steps ({self.n_action_steps}) must equal executed_tail k_h "
                              f"({self.executed_tail}): select_action queues the k_h executed targets")
+
+    @property
+    def action_position_scale(self) -> float:
+        """Metres per unit of the action positions (``action_translation_scale`` or the legacy one)."""
+        return self.translation_scale if self.action_translation_scale is None else self.action_translation_scale
 
     @property
     def prediction_horizon(self) -> int:

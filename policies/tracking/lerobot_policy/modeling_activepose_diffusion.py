@@ -47,21 +47,34 @@ class ActivePoseDiffusionModel(DiffusionModel):
             R = torch.eye(3, dtype=state.dtype, device=state.device).expand(len(state), 3, 3)
         return ref, R
 
-    def _to_ref(self, x: Tensor, ref: Tensor, R: Tensor) -> Tensor:
-        """Poses ``x`` ``(B, T, >=9)`` (xyz + R6D + extras) expressed in the reference frame and scaled."""
+    def _to_ref(self, x: Tensor, ref: Tensor, R: Tensor, action: bool = False) -> Tensor:
+        """Poses ``x`` ``(B, T, >=9)`` (xyz + R6D + extras) expressed in the reference frame and scaled
+        (``action``: with the action scales)."""
+        cfg = self.config
         out = x.clone()
         Rt = R.transpose(-1, -2)[:, None]
-        out[..., :3] = (Rt @ (x[..., :3] - ref[:, None])[..., None])[..., 0] / self.config.translation_scale
-        if self.config.relative_frame == "flange":
+        scale = cfg.action_position_scale if action else cfg.translation_scale
+        out[..., :3] = (Rt @ (x[..., :3] - ref[:, None])[..., None])[..., 0] / scale
+        if cfg.relative_frame == "flange":
             out[..., 3:9] = matrix_to_r6d_torch(Rt @ r6d_to_matrix_torch(x[..., 3:9]))
+            if action and cfg.action_rotation_scale is not None:
+                out[..., 3:9] = (out[..., 3:9] - self._identity_r6d(x)) / cfg.action_rotation_scale
         return out
+
+    @staticmethod
+    def _identity_r6d(x: Tensor) -> Tensor:
+        return torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=x.dtype, device=x.device)
 
     def from_model_frame(self, x: Tensor, ref: Tensor, R: Tensor) -> Tensor:
         """Inverse of the action mapping: model-frame poses ``(B, T, 9)`` -> base-frame xyz + R6D."""
+        cfg = self.config
         out = x.clone()
-        out[..., :3] = (R[:, None] @ (x[..., :3] * self.config.translation_scale)[..., None])[..., 0] + ref[:, None]
-        if self.config.relative_frame == "flange":
-            out[..., 3:9] = matrix_to_r6d_torch(R[:, None] @ r6d_to_matrix_torch(x[..., 3:9]))
+        out[..., :3] = (R[:, None] @ (x[..., :3] * cfg.action_position_scale)[..., None])[..., 0] + ref[:, None]
+        if cfg.relative_frame == "flange":
+            r6d = x[..., 3:9]
+            if cfg.action_rotation_scale is not None:
+                r6d = r6d * cfg.action_rotation_scale + self._identity_r6d(x)
+            out[..., 3:9] = matrix_to_r6d_torch(R[:, None] @ r6d_to_matrix_torch(r6d))
         return out
 
     def to_model_frame(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
@@ -87,7 +100,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
         if OBS_ENV_STATE in batch:
             out[OBS_ENV_STATE] = self._to_ref(batch[OBS_ENV_STATE], ref, R)
         if ACTION in batch:
-            out[ACTION] = self._to_ref(batch[ACTION], ref, R)
+            out[ACTION] = self._to_ref(batch[ACTION], ref, R, action=True)
         return out, ref, R
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
