@@ -1,0 +1,115 @@
+"""Open-loop fit of a diffusion tracker to recorded demonstrations.
+
+    python -m benchmarks.tracker_fit --dataset-root data/heldout --repo-id local/heldout
+        [--checkpoint checkpoints/diffusion_tracker/pretrained_model ...] [--every 5] [--episodes N]
+        [--seed 0] [--out benchmarks/results/tracker_fit.md]
+
+Closed-loop success (``benchmarks.tracking``) mixes how well the model fits the expert with how
+its errors compound. This measures the first: at every ``--every``-th frame ``t`` of each
+recorded episode (a LeRobotDataset of ``policies.teleop.record``), the tracker denoises its
+``K`` future flange poses from the *recorded* ``H``-frame history, and they are compared with the
+recorded actions ``a[t .. t+K-1]`` (the expert's targets; ``a[t]`` is the target reached at
+``t+1``). Reported: median and 90th-percentile position error (mm) and rotation error (deg) at
+the first and the last predicted pose, next to how far the expert moves over the horizon.
+Use episodes the checkpoint was not trained on (seeds outside its demonstrations') for a
+held-out number, and its own demonstrations for the training fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+
+import numpy as np
+
+from benchmarks.common import provenance
+
+
+def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5,
+               episodes: int | None = None, seed: int = 0) -> dict:
+    """Open-loop errors of ``checkpoint`` on the dataset (see the module docstring)."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from activepose_envs.geometry import rotation_log, vec9_to_pose
+    from policies.tracking.diffusion import DiffusionTracker, checkpoint_digest
+
+    tracker = DiffusionTracker(checkpoint, seed=seed)
+    H, K = tracker.config.history, tracker.config.prediction_horizon
+    ds = LeRobotDataset(repo_id, root=root)
+    hf = ds.hf_dataset.with_format("numpy")
+    st = np.asarray(hf["observation.state"], dtype=np.float64)
+    es = np.asarray(hf["observation.environment_state"], dtype=np.float64)
+    ac = np.asarray(hf["action"], dtype=np.float64)
+    ep = np.asarray(hf["episode_index"])
+    rows = []
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for e in np.unique(ep)[:episodes]:
+            idx = np.where(ep == e)[0]
+            for j in range(H - 1, len(idx) - K + 1, every):
+                hist = idx[j - H + 1:j + 1]
+                P = vec9_to_pose(tracker.predict_horizon(st[hist], es[hist]))
+                T = vec9_to_pose(ac[idx[j]:idx[j] + K])
+                dp = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3
+                dr = np.degrees([np.linalg.norm(rotation_log(a[:3, :3].T @ b[:3, :3])) for a, b in zip(P, T)])
+                move = np.linalg.norm(T[-1, :3, 3] - vec9_to_pose(st[idx[j]])[:3, 3]) * 1e3
+                rows.append((dp[0], dp[-1], dr[0], dr[-1], move))
+    if not rows:
+        raise ValueError(f"{root}: no (selected) episode is longer than H + K - 1 = {H + K - 1} frames")
+    r = np.asarray(rows)
+    med, p90 = np.median(r, axis=0), np.percentile(r, 90, axis=0)
+    return {"checkpoint": checkpoint, "digest": checkpoint_digest(checkpoint), "windows": len(r),
+            "episodes": int(len(np.unique(ep)[:episodes])), "pos_first_mm": med[0], "pos_last_mm": med[1],
+            "pos_last_p90_mm": p90[1], "rot_first_deg": med[2], "rot_last_deg": med[3],
+            "rot_last_p90_deg": p90[3], "expert_motion_mm": med[4], "seconds": time.perf_counter() - t0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset-root", type=pathlib.Path, required=True)
+    ap.add_argument("--repo-id", required=True)
+    ap.add_argument("--checkpoint", action="append", default=None,
+                    help="pretrained_model folder (repeat to compare; default: the shipped one)")
+    ap.add_argument("--every", type=int, default=5, help="evaluate every N-th frame (>= 1)")
+    ap.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
+    ap.add_argument("--seed", type=int, default=0, help="the diffusion sampling noise")
+    ap.add_argument("--out", type=pathlib.Path, default=None, help="also write this markdown table")
+    args = ap.parse_args(argv)
+    if args.every < 1:
+        ap.error("--every must be >= 1")
+    if args.episodes is not None and args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    if not (args.dataset_root / "meta" / "info.json").is_file():
+        ap.error(f"{args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
+    from policies.tracking.diffusion import DEFAULT_CHECKPOINT
+
+    results = []
+    for ckpt in args.checkpoint or [str(DEFAULT_CHECKPOINT)]:
+        try:
+            res = fit_errors(ckpt, args.repo_id, args.dataset_root, args.every, args.episodes, args.seed)
+        except (FileNotFoundError, ValueError) as e:
+            ap.error(str(e))
+        results.append(res)
+    lines = [
+        "| checkpoint | digest | episodes | windows | pos err t+1 (mm, median) | pos err t+K (median) | (p90) "
+        "| rot err t+1 (deg, median) | rot err t+K (median) | (p90) | expert motion over the horizon (mm, median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(f"| `{r['checkpoint']}` | {r['digest']} | {r['episodes']} | {r['windows']} | {r['pos_first_mm']:.1f} "
+                     f"| {r['pos_last_mm']:.1f} | {r['pos_last_p90_mm']:.1f} | {r['rot_first_deg']:.2f} "
+                     f"| {r['rot_last_deg']:.2f} | {r['rot_last_p90_deg']:.2f} | {r['expert_motion_mm']:.1f} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.out is not None:
+        head = provenance("benchmarks.tracker_fit")
+        args.out.write_text(f"# Open-loop fit of the diffusion tracker\n\n{head}\n- dataset: `{args.dataset_root}` "
+                            f"(`{args.repo_id}`), every {args.every}th frame, sampling seed {args.seed}\n\n{table}\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
