@@ -23,7 +23,9 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             Those positions are small (median ~1 cm, 99th percentile ~0.1 m, max ~0.17 m in the
             demonstrations), so at 0.6 m per unit they use ~2 % of the sampler's [-1, 1] range
             and a model error of 0.03 units is 18 mm; 0.15 spreads them over the range, as
-            Diffusion Policy's min/max action normalisation does.
+            Diffusion Policy's min/max action normalisation does (measured at 0.15 / 0.5 after
+            6,000 steps: no better closed loop or open loop than the legacy scaling,
+            ``benchmarks/results/tracking.md``; so the default stays legacy).
         action_rotation_scale: with ``relative_frame="flange"``, the action's R6D is given as its
             deviation from the identity divided by this (``None``: 1, R6D as is). The flange turns
             by a few degrees over a horizon, so its R6D differs from the identity's by ~0.05.
