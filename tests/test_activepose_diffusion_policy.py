@@ -115,17 +115,22 @@ def test_flange_frame_sees_the_scene_as_the_camera_does_and_maps_back_exactly():
     p_rel = m0[ENV][0, -1, :3].double().numpy() * policy.config.translation_scale
     R_e = vec9_to_pose(s[0, -1].double().numpy())[:3, :3]
     np.testing.assert_allclose(R_e @ p_rel, e[0, -1, :3].double().numpy() - s[0, -1, :3].double().numpy(), atol=1e-5)
-    # Round trip of the action horizon, and sample_future = the raw sample mapped back.
+    _check_round_trip_and_sampling(policy, s, e, a, m0,
+                                   lambda raw: np.c_[raw[:, :3] * policy.config.translation_scale, raw[:, 3:]])
+
+
+def _check_round_trip_and_sampling(policy, s, e, a, m, raw_to_flange):
+    """The action horizon ``a`` round-trips through the model frame (``m`` = its to_model_frame),
+    and sample_future is the raw sample mapped back: ``T_base_flange @ raw_to_flange(raw)``."""
     ref, R = policy.diffusion._reference(s)
-    back = policy.diffusion.from_model_frame(m0[ACTION], ref, R)
+    back = policy.diffusion.from_model_frame(m[ACTION], ref, R)
     np.testing.assert_allclose(vec9_to_pose(back.double().numpy()), vec9_to_pose(a.double().numpy()), atol=1e-5)
     noise = torch.randn(1, policy.config.horizon, 9, generator=torch.Generator().manual_seed(4))
     with torch.no_grad():
         future = policy.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
-        cond = policy.diffusion._prepare_global_conditioning(m0)
-        raw = policy.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14]
-    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(
-        np.c_[raw[0, :, :3].double().numpy() * policy.config.translation_scale, raw[0, :, 3:].double().numpy()])
+        cond = policy.diffusion._prepare_global_conditioning(m)
+        raw = policy.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14].double().numpy()
+    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(raw_to_flange(raw[0]))
     np.testing.assert_allclose(vec9_to_pose(future[0].double().numpy()), expected, atol=1e-5)
 
 
@@ -182,22 +187,13 @@ def test_action_scales_spread_the_horizon_over_the_sampler_range_and_map_back_ex
     s, e = _history(np.random.default_rng(5))
     a = torch.cat([s, s + 0.01 * torch.randn_like(s), s[:, :4]], dim=1)
     m_l, _ = legacy.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
-    m_s, ref = scaled.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
+    m_s, _ = scaled.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
     torch.testing.assert_close(m_l[ENV], m_s[ENV])  # observations are scaled as before
     torch.testing.assert_close(m_s[ACTION][..., :3], m_l[ACTION][..., :3] * 4.0, atol=1e-5, rtol=1e-5)
     dev_l = (m_l[ACTION][..., 3:9] - torch.tensor([1.0, 0, 0, 0, 1.0, 0])).abs().max()
     torch.testing.assert_close(m_s[ACTION][..., 3:9].abs().max(), dev_l * 2.0, atol=1e-5, rtol=1e-4)
-    _, R = scaled.diffusion._reference(s)
-    back = scaled.diffusion.from_model_frame(m_s[ACTION], ref, R)
-    np.testing.assert_allclose(vec9_to_pose(back.double().numpy()), vec9_to_pose(a.double().numpy()), atol=1e-5)
-    noise = torch.randn(1, scaled.config.horizon, 9, generator=torch.Generator().manual_seed(4))
-    with torch.no_grad():
-        future = scaled.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
-        cond = scaled.diffusion._prepare_global_conditioning(m_s)
-        raw = scaled.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14].double().numpy()
-    r6d = raw[0, :, 3:] * 0.5 + np.array([1.0, 0, 0, 0, 1.0, 0])
-    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(np.c_[raw[0, :, :3] * 0.15, r6d])
-    np.testing.assert_allclose(vec9_to_pose(future[0].double().numpy()), expected, atol=1e-5)
+    _check_round_trip_and_sampling(scaled, s, e, a, m_s, lambda raw: np.c_[
+        raw[:, :3] * 0.15, raw[:, 3:] * 0.5 + np.array([1.0, 0, 0, 0, 1.0, 0])])
     with pytest.raises(ValueError, match="relative_frame='flange'"):
         _policy(action_rotation_scale=0.5)
     with pytest.raises(ValueError, match="action_translation_scale"):
