@@ -43,10 +43,11 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
     es = np.asarray(hf["observation.environment_state"], dtype=np.float64)
     ac = np.asarray(hf["action"], dtype=np.float64)
     ep = np.asarray(hf["episode_index"])
+    chosen = np.unique(ep)[:episodes]
     rows = []
     t0 = time.perf_counter()
     with torch.no_grad():
-        for e in np.unique(ep)[:episodes]:
+        for e in chosen:
             idx = np.where(ep == e)[0]
             for j in range(H - 1, len(idx) - K + 1, every):
                 hist = idx[j - H + 1:j + 1]
@@ -61,7 +62,7 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
     r = np.asarray(rows)
     med, p90 = np.median(r, axis=0), np.percentile(r, 90, axis=0)
     return {"checkpoint": checkpoint, "digest": checkpoint_digest(checkpoint), "windows": len(r),
-            "episodes": int(len(np.unique(ep)[:episodes])), "pos_first_mm": med[0], "pos_last_mm": med[1],
+            "episodes": len(chosen), "pos_first_mm": med[0], "pos_last_mm": med[1],
             "pos_last_p90_mm": p90[1], "rot_first_deg": med[2], "rot_last_deg": med[3],
             "rot_last_p90_deg": p90[3], "expert_motion_mm": med[4], "seconds": time.perf_counter() - t0}
 

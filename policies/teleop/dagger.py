@@ -25,7 +25,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.geometry import invert, vec9_to_pose
+from activepose_envs.geometry import vec9_to_pose
+from policies.tracking.base import T_E_C
+from policies.tracking.expert import ExpertConfig
 
 
 @dataclass(frozen=True)
@@ -42,7 +44,7 @@ class TakeoverConfig:
     max_distance_error: float = 0.06  # m
     max_off_axis_deg: float = 15.0
     hold_steps: int = 10
-    standoff: float = 0.36
+    standoff: float = ExpertConfig.standoff
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_visible <= 1.0:
@@ -75,15 +77,13 @@ def takeover_reason(obs: dict[str, Any], info: dict[str, Any], config: TakeoverC
 
     Uses the env's privileged ground truth (``info["privileged"]``, visibility): this is the
     teacher's decision, never an input of the learner."""
-    from policies.tracking.base import T_C_E
-
     if not info.get("pose_valid", True):
         return "invalid"
     if float(info.get("visible_fraction", 1.0)) < config.min_visible:
         return "hidden"
-    T_bc = vec9_to_pose(np.asarray(obs["agent_pos"], dtype=float)) @ invert(T_C_E)
+    T_bc = vec9_to_pose(np.asarray(obs["agent_pos"], dtype=float)) @ T_E_C
     T_bo = np.asarray(info["privileged"]["T_base_obj"], dtype=float)
-    p_c = invert(T_bc)[:3, :3] @ (T_bo[:3, 3] - T_bc[:3, 3])  # part centre in the camera frame
+    p_c = T_bc[:3, :3].T @ (T_bo[:3, 3] - T_bc[:3, 3])  # part centre in the camera frame
     dist = float(np.linalg.norm(p_c))
     if abs(dist - config.standoff) > config.max_distance_error:
         return "distance"

@@ -82,18 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     perturbation = ActionPerturbation(perturb_cfg) if perturb_cfg.enabled else None
     takeover = None
     if args.dagger is not None:
-        from .dagger import TakeoverConfig
+        from .dagger import DAggerExecutor, TakeoverConfig
 
         if perturbation is not None or args.teleop != "expert":
             ap.error("--dagger runs the learner with the scripted expert as labeller; it cannot be combined "
                      "with --perturb-* or --teleop keyboard")
         try:
-            from policies.tracking import ExpertConfig
-
             takeover = TakeoverConfig(min_visible=args.takeover_visible,
                                       max_distance_error=args.takeover_distance_mm / 1000.0,
-                                      max_off_axis_deg=args.takeover_off_axis_deg, hold_steps=args.takeover_hold,
-                                      standoff=ExpertConfig().standoff)
+                                      max_off_axis_deg=args.takeover_off_axis_deg, hold_steps=args.takeover_hold)
         except ValueError as e:
             ap.error(str(e))
 
@@ -142,8 +139,6 @@ def main(argv: list[str] | None = None) -> int:
                     run_interactive(env, recorder, seed, TASKS[sc])
                     out_saved = True
                 elif learner is not None:
-                    from .dagger import DAggerExecutor
-
                     expert = ScriptedExpert(env, seed=seed)
                     executor = DAggerExecutor(learner, expert, takeover)
                     out = recorder.record_episode(env, expert, seed=seed, task=TASKS[sc], keep_failed=True,
