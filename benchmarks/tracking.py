@@ -50,7 +50,11 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "world_camera":
         return WorldCameraPolicy()
     if method == "expert":
-        return ScriptedExpert(env)
+        from policies.tracking.expert import ExpertConfig
+
+        job = job or {}
+        return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
+                                                alternatives=job.get("expert_alternatives", "random")))
     if method == "diffusion":
         import torch
 
@@ -158,6 +162,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
     ap.add_argument("--tracker-samples", type=int, default=1,
                     help="diffusion horizons averaged per call (DiffusionTrackerConfig.n_samples; 1 = the paper's)")
+    ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
+                    help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
+    ap.add_argument("--expert-alternatives", choices=["random", "ring"], default="random",
+                    help="expert: random alternative viewing directions or a fixed ring")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -180,10 +188,16 @@ def main(argv: list[str] | None = None) -> None:
             ap.error("--tracker-samples must be >= 1")
         if args.tracker_samples != 1:  # a different tracker: its own trials
             ckpt_tag += f"|n{args.tracker_samples}"
+    expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
+                                      ("expert_alternatives", args.expert_alternatives))
+                   if v != ap.get_default(k)}  # the default expert keeps its trial keys
+    expert_tag = "".join(f"|{v}" for v in expert_opts.values())
     jobs = [
-        {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else ""), "method": m, "scenario": s, "object": o, "seed": args.seed + i,
+        {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else expert_tag if m == "expert" else ""),
+         "method": m, "scenario": s, "object": o, "seed": args.seed + i,
          **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {}),
-         **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {})}
+         **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {}),
+         **(expert_opts if m == "expert" else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
     results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking")

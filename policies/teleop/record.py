@@ -71,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--takeover-off-axis-deg", type=float, default=15.0,
                     help="DAgger: ... or when the part is this far off the optical axis")
     ap.add_argument("--takeover-hold", type=int, default=10, help="DAgger: steps the expert keeps control")
+    ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
+                    help="the expert aims ahead on the manipulation plan (privileged) or on the part's "
+                         "observed motion (learnable from the policy's inputs)")
+    ap.add_argument("--expert-alternatives", choices=["random", "ring"], default="random",
+                    help="the expert's alternative viewing directions: random, or a fixed ring (deterministic)")
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
@@ -98,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import activepose_envs  # noqa: F401
     from policies.tracking import ScriptedExpert
+    from policies.tracking.expert import ExpertConfig
+
+    expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives)
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = set(scenarios) - set(SCENARIO_IDS)
@@ -139,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
                     run_interactive(env, recorder, seed, TASKS[sc])
                     out_saved = True
                 elif learner is not None:
-                    expert = ScriptedExpert(env, seed=seed)
+                    expert = ScriptedExpert(env, expert_cfg, seed=seed)
                     executor = DAggerExecutor(learner, expert, takeover)
                     out = recorder.record_episode(env, expert, seed=seed, task=TASKS[sc], keep_failed=True,
                                                   executor=executor)
@@ -149,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{'success' if out.success else 'pose-loss'}; expert drove {100 * st.expert_fraction:.0f} %, "
                           f"{st.takeovers} take-overs {st.reasons})", flush=True)
                 else:
-                    out = recorder.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[sc],
+                    out = recorder.record_episode(env, ScriptedExpert(env, expert_cfg, seed=seed), seed=seed, task=TASKS[sc],
                                                   perturbation=perturbation)
                     out_saved = out.saved
                     print(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "

@@ -2,9 +2,12 @@
 
 What it knows that a policy does not (all read from the env, documented as privileged):
 
-* the object's true pose now and its planned motion ``lookahead`` seconds ahead
-  (``env._motion``, the manipulation arm's plan), so it anticipates motion and keeps
-  moving through occlusions instead of waiting for the tracker;
+* the object's true pose now and, with ``anticipation="plan"``, its planned motion
+  ``lookahead`` seconds ahead (``env._motion``, the manipulation arm's plan), so it
+  anticipates motion and keeps moving through occlusions instead of waiting for the
+  tracker. With ``anticipation="history"`` it extrapolates the part's observed motion
+  instead (its mean velocity over the last ``history_frames`` frames, as a teleoperator
+  watching the part would): what the tracker policy sees, so a policy can learn it;
 * the visibility model of the scene (which viewing directions are hidden by the hand,
   the arm or the occluder), so it picks unoccluded viewpoints and re-acquires after an
   occlusion.
@@ -13,12 +16,16 @@ What it does: every step it chooses a camera position at the standoff ``standoff
 the anticipated object position, along the current viewing direction blended with a
 preferred elevation; every ``replan_every`` steps it scores a few alternative directions
 with the visibility model and the camera IK and moves towards the best (more visible,
-reachable, close to the current one). The camera looks at the object; motion per step is
+reachable, close to the current one). The alternatives are random perturbations of the
+current direction (``alternatives="random"``) or a fixed ring of ``n_alternatives``
+directions ``ring_angle_deg`` around it (``"ring"``): the same state then gives the same
+choice, so the demonstrations are a function of the state. The camera looks at the object; motion per step is
 capped (smooth), and the env's IK executes it within the joint velocity limits.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,6 +50,21 @@ class ExpertConfig:
     n_alternatives: int = 8
     min_visible: float = 0.6
     max_dir_step: float = 0.12  # rad per step the viewing direction may turn
+    anticipation: str = "plan"  # "plan" (privileged manipulation plan) or "history" (observed motion)
+    history_frames: int = 5  # "history": frames of the part's past positions its velocity is taken over
+    alternatives: str = "random"  # "random" perturbations or a fixed "ring" around the current direction
+    ring_angle_deg: float = 25.0  # "ring": angle between the current direction and each alternative
+
+    def __post_init__(self) -> None:
+        if self.anticipation not in ("plan", "history"):
+            raise ValueError(f"anticipation must be 'plan' (the manipulation plan, privileged) or 'history' "
+                             f"(extrapolate the observed motion), got {self.anticipation!r}")
+        if self.alternatives not in ("random", "ring"):
+            raise ValueError(f"alternatives must be 'random' or 'ring', got {self.alternatives!r}")
+        if self.history_frames < 2:
+            raise ValueError(f"history_frames must be >= 2 (a velocity needs two positions), got {self.history_frames}")
+        if self.lookahead < 0:
+            raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
 
 
 def _slerp_capped(R0: NDArray, R1: NDArray, max_angle: float) -> NDArray:
@@ -62,6 +84,7 @@ class ScriptedExpert:
         self._dir: NDArray | None = None
         self._k = 0
         self._resync = False
+        self._past: deque[NDArray] = deque(maxlen=config.history_frames)
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         e = self.env
@@ -71,6 +94,7 @@ class ScriptedExpert:
         self._dir = d / np.linalg.norm(d)
         self._k = 0
         self._resync = False
+        self._past.clear()
 
     def follow_camera(self) -> None:
         """Take the camera's *current* viewing direction as the expert's own at the next ``act``.
@@ -83,6 +107,12 @@ class ScriptedExpert:
     def _future_object(self, dt_ahead: float) -> NDArray:
         e = self.env
         T_now = e.T_world_obj_true()
+        if self.config.anticipation == "history":
+            past = np.asarray(self._past)
+            if len(past) < 2:
+                return T_now[:3, 3].copy()
+            v = (past[-1] - past[0]) / (len(past) - 1)  # metres per control step
+            return T_now[:3, 3] + v * dt_ahead * e.config.control_hz
         motion = e._motion
         k_now = e._t
         k_f = min(len(motion) - 1, k_now + int(round(dt_ahead * e.config.control_hz)))
@@ -110,6 +140,28 @@ class ScriptedExpert:
         joint_move = float(np.linalg.norm(res.q - q_save))
         return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir)
 
+    def _alternatives(self, d: NDArray) -> list[NDArray]:
+        """Candidate viewing directions around ``d`` (unit vectors, above the horizontal)."""
+        cfg = self.config
+        out = []
+        if cfg.alternatives == "random":
+            for _ in range(cfg.n_alternatives):
+                alt = d + self.rng.normal(0, 0.45, 3)
+                alt[2] = abs(alt[2]) + 0.2
+                out.append(alt / np.linalg.norm(alt))
+            return out
+        # A ring around d: axes perpendicular to d, starting from the horizontal one.
+        u = np.cross(d, [0.0, 0.0, 1.0])
+        u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0, 0.0])
+        w = np.cross(d, u)
+        ang = np.radians(cfg.ring_angle_deg)
+        for i in range(cfg.n_alternatives):
+            phi = 2 * np.pi * i / cfg.n_alternatives
+            alt = np.cos(ang) * d + np.sin(ang) * (np.cos(phi) * u + np.sin(phi) * w)
+            alt[2] = max(alt[2], 0.2)
+            out.append(alt / np.linalg.norm(alt))
+        return out
+
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
         if self._dir is None:
             raise RuntimeError("ScriptedExpert.reset(obs, info) must be called first")
@@ -120,6 +172,7 @@ class ScriptedExpert:
             d = e.T_world_cam("wrist")[:3, 3] - p_now
             self._dir = d / max(float(np.linalg.norm(d)), 1e-9)
             self._resync = False
+        self._past.append(p_now)  # one act per control step
         p_fut = self._future_object(cfg.lookahead)
         p_look = 0.5 * (p_now + p_fut)
         T_wc = e.T_world_cam("wrist")
@@ -131,10 +184,7 @@ class ScriptedExpert:
         d = np.r_[np.cos(el) * horiz, np.sin(el)]
         best, best_s = d, self._score_direction(d, p_fut, p_look)
         if best_s < cfg.min_visible or self._k % cfg.replan_every == 0:
-            for _ in range(cfg.n_alternatives):
-                alt = d + self.rng.normal(0, 0.45, 3)
-                alt[2] = abs(alt[2]) + 0.2
-                alt /= np.linalg.norm(alt)
+            for alt in self._alternatives(d):
                 sc = self._score_direction(alt, p_fut, p_look)
                 if sc > best_s + 0.05:
                     best, best_s = alt, sc

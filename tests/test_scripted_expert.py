@@ -1,0 +1,92 @@
+"""The scripted teleoperator's observable mode: what it aims at must be learnable from the
+tracker policy's inputs (the part's observed motion, not the manipulation plan), and the same
+state must give the same demonstration."""
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import activepose_envs  # noqa: F401
+from policies.tracking import ScriptedExpert
+from policies.tracking.expert import ExpertConfig
+
+OBSERVABLE = ExpertConfig(anticipation="history", alternatives="ring")
+
+
+def _frozen_plan(motion, k_now):
+    """The manipulation plan with the part standing still from step ``k_now`` on."""
+    frozen = copy.deepcopy(motion)
+    for k in range(k_now, len(frozen)):
+        frozen[k] = frozen[k_now].copy()
+    return frozen
+
+
+@pytest.mark.parametrize("cfg, plan_matters", [(OBSERVABLE, False), (ExpertConfig(alternatives="ring"), True)])
+def test_observable_expert_does_not_read_the_plan_and_is_deterministic(cfg, plan_matters):
+    """Two observable experts with different random seeds give the same targets at every step,
+    even when one of them is shown a plan in which the part stops; the plan-reading expert's
+    targets change with the plan (so the comparison can fail)."""
+    env = gym.make("ActivePose/TrackLinear-v0", object="peg")
+    u = env.unwrapped
+    obs, info = env.reset(seed=3)
+    a, b = ScriptedExpert(env, cfg, seed=1), ScriptedExpert(env, cfg, seed=2)
+    a.reset(obs, info)
+    b.reset(obs, info)
+    differed = 0
+    for k in range(40):
+        act_a = a.act(obs)
+        real = u._motion
+        u._motion = _frozen_plan(real, u._t)
+        try:
+            act_b = b.act(obs)
+        finally:
+            u._motion = real
+        if plan_matters:
+            differed += int(np.linalg.norm(act_a[:3] - act_b[:3]) > 1e-4)
+            b = copy.copy(a)  # resynchronise (the experts keep state between steps)
+            b._past = copy.copy(a._past)
+        else:
+            np.testing.assert_allclose(act_b, act_a, atol=1e-9, err_msg=f"step {k}")
+        obs, _, term, trunc, info = env.step(act_a)
+        assert not term, f"the expert lost the part at step {k}"
+    if plan_matters:
+        assert differed > 10
+    env.close()
+
+
+def test_history_anticipation_extrapolates_the_observed_motion():
+    """On the long-range linear motion (smooth, ~2 cm per 0.6 s at mid-course) the part's observed
+    velocity predicts the plan: the point the observable expert aims at 0.6 s ahead stays within
+    5 mm of the plan's; right after reset (no motion seen yet) it aims at the part itself."""
+    env = gym.make("ActivePose/TrackLinear-v0", object="flange")
+    u = env.unwrapped
+    obs, info = env.reset(seed=5)
+    expert = ScriptedExpert(env, OBSERVABLE)
+    expert.reset(obs, info)
+    np.testing.assert_allclose(expert._future_object(0.6), u.T_world_obj_true()[:3, 3])
+    plan_expert = ScriptedExpert(env, ExpertConfig())
+    gaps, leads = [], []
+    for k in range(150):
+        obs, _, term, _, info = env.step(expert.act(obs))
+        assert not term
+        if k >= 50:
+            p_now = u.T_world_obj_true()[:3, 3]
+            hist, plan = expert._future_object(0.6), plan_expert._future_object(0.6)
+            gaps.append(np.linalg.norm(hist - plan))
+            leads.append(np.linalg.norm(plan - p_now))
+    assert np.median(leads) > 0.015  # the part really moves over the look-ahead
+    assert max(gaps) < 0.005
+    env.close()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"anticipation": "oracle"}, "anticipation must be"),
+    ({"alternatives": "grid"}, "alternatives must be"),
+    ({"history_frames": 1}, "history_frames must be >= 2"),
+    ({"lookahead": -0.1}, "lookahead must be >= 0"),
+])
+def test_bad_expert_config_is_explained(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ExpertConfig(**kwargs)
