@@ -119,10 +119,11 @@ def test_flange_frame_sees_the_scene_as_the_camera_does_and_maps_back_exactly():
                                    lambda raw: np.c_[raw[:, :3] * policy.config.translation_scale, raw[:, 3:]])
 
 
-def _check_round_trip_and_sampling(policy, s, e, a, m, raw_to_flange):
+def _check_round_trip_and_sampling(policy, s, e, a, m, raw_to_frame):
     """The action horizon ``a`` round-trips through the model frame (``m`` = its to_model_frame),
-    and sample_future is the raw sample mapped back: ``T_base_flange @ raw_to_flange(raw)``."""
-    ref, R = policy.diffusion._reference(s)
+    and sample_future is the raw sample mapped back: ``T_base_frame @ raw_to_frame(raw)``, the
+    model frame's pose in the base frame (the current flange's, or its axes at the part)."""
+    ref, R = policy.diffusion._reference(s, e)
     back = policy.diffusion.from_model_frame(m[ACTION], ref, R)
     np.testing.assert_allclose(vec9_to_pose(back.double().numpy()), vec9_to_pose(a.double().numpy()), atol=1e-5)
     noise = torch.randn(1, policy.config.horizon, 9, generator=torch.Generator().manual_seed(4))
@@ -130,8 +131,45 @@ def _check_round_trip_and_sampling(policy, s, e, a, m, raw_to_flange):
         future = policy.diffusion.sample_future({STATE: s, ENV: e}, noise=noise)
         cond = policy.diffusion._prepare_global_conditioning(m)
         raw = policy.diffusion.conditional_sample(1, global_cond=cond, noise=noise)[:, 4:14].double().numpy()
-    expected = vec9_to_pose(s[0, -1].double().numpy()) @ vec9_to_pose(raw_to_flange(raw[0]))
+    T_frame = make_pose(R[0].double().numpy(), ref[0].double().numpy())
+    expected = T_frame @ vec9_to_pose(raw_to_frame(raw[0]))
     np.testing.assert_allclose(vec9_to_pose(future[0].double().numpy()), expected, atol=1e-5)
+
+
+def test_object_frame_gives_targets_relative_to_the_part_and_maps_back_exactly():
+    """relative_frame="object": the model's origin is the part's last observed position and its
+    axes the flange's, so a whole-scene motion changes only the absolute flange rotation and part
+    position it is told; a camera holding its view of the part has the same targets wherever the
+    part is; sampled horizons come back through the part's position and the flange's axes."""
+    policy = _policy(relative_frame="object")
+    s, e = _history(np.random.default_rng(5))
+    a = torch.cat([s, s + 0.01 * torch.randn_like(s), s[:, :4]], dim=1)
+    G = make_pose(axis_angle_to_matrix(np.array([-0.2, 0.7, 1.0]), 0.8), np.array([-0.08, 0.1, 0.02]))
+    m0, _ = policy.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: a})
+    m1, _ = policy.diffusion.to_model_frame({STATE: _moved(s, G), ENV: _moved(e, G), ACTION: _moved(a, G)})
+    torch.testing.assert_close(m0[ACTION], m1[ACTION], atol=1e-5, rtol=0)
+    torch.testing.assert_close(m0[STATE][:, :, :3], m1[STATE][:, :, :3], atol=1e-5, rtol=0)
+    torch.testing.assert_close(m0[ENV][:, :-1], m1[ENV][:, :-1], atol=1e-5, rtol=0)
+    torch.testing.assert_close(m0[STATE][:, -1, 3:], s[:, -1, 3:])  # the flange's absolute R6D
+    scale = policy.config.translation_scale
+    center = torch.tensor(policy.config.workspace_center)
+    torch.testing.assert_close(m0[ENV][:, -1, :3] * scale + center, e[:, -1, :3])  # where the part is
+    # The current flange seen from the part, in the flange's axes: R_e^T (p_e - p_o).
+    R_e = vec9_to_pose(s[0, -1].double().numpy())[:3, :3]
+    np.testing.assert_allclose(R_e @ (m0[STATE][0, -1, :3].double().numpy() * scale),
+                               (s[0, -1, :3] - e[0, -1, :3]).double().numpy(), atol=1e-5)
+    # Holding the view: targets = the current flange; translate the part 5 cm and the targets with
+    # it: the model sees the same targets (the flange-frame model sees ones 5 cm away).
+    shift = torch.tensor([0.05, 0.0, 0.0])
+    hold = s[:, -1:].repeat(1, 14, 1)
+    moved = {STATE: s.clone(), ENV: e.clone(), ACTION: hold.clone()}
+    moved[ENV][:, -1, :3] += shift
+    moved[ACTION][..., :3] += shift
+    h0, _ = policy.diffusion.to_model_frame({STATE: s, ENV: e, ACTION: hold})
+    h1, _ = policy.diffusion.to_model_frame(moved)
+    torch.testing.assert_close(h0[ACTION], h1[ACTION], atol=1e-5, rtol=0)
+    _check_round_trip_and_sampling(policy, s, e, a, m0,
+                                   lambda raw: np.c_[raw[:, :3] * policy.config.translation_scale, raw[:, 3:]])
 
 
 def test_config_rejects_an_action_queue_that_is_not_the_executed_tail():
@@ -194,7 +232,9 @@ def test_action_scales_spread_the_horizon_over_the_sampler_range_and_map_back_ex
     torch.testing.assert_close(m_s[ACTION][..., 3:9].abs().max(), dev_l * 2.0, atol=1e-5, rtol=1e-4)
     _check_round_trip_and_sampling(scaled, s, e, a, m_s, lambda raw: np.c_[
         raw[:, :3] * 0.15, raw[:, 3:] * 0.5 + np.array([1.0, 0, 0, 0, 1.0, 0])])
-    with pytest.raises(ValueError, match="relative_frame='flange'"):
+    with pytest.raises(ValueError, match="relative_frame='object' puts the action positions"):
+        _policy(relative_frame="object", action_translation_scale=0.15)
+    with pytest.raises(ValueError, match="relative_frame='flange' or 'object'"):
         _policy(action_rotation_scale=0.5)
     with pytest.raises(ValueError, match="action_translation_scale"):
         _policy(relative_frame="flange", action_translation_scale=0.0)

@@ -15,7 +15,9 @@ tracker see exactly the same thing:
   flange pose and its positions divided by ``translation_scale``: with ``"translation"`` only
   the position is relative (base-frame axes, absolute R6D); with ``"flange"`` the whole pose is
   in the current flange frame, so the model sees the part and its own past motion as the wrist
-  camera does. The current flange pose itself is kept absolutely (position centred on
+  camera does; with ``"object"`` the axes are the flange's but the origin is the part's last
+  observed position, so the targets say where the camera should be relative to the part. The
+  frame's own origin and the current flange rotation are kept absolutely (position centred on
   ``workspace_center``, R6D), so that the model still knows where in the arm's reach it is.
   The policy is thus invariant to where on the table the part is carried -- a base-frame
   model has to see every region of the workspace in the demonstrations (session 3: 0 % on

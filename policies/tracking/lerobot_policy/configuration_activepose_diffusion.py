@@ -34,7 +34,14 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         relative_frame: ``"translation"``: positions relative to the current flange position along
             the base axes, rotations absolute R6D; ``"flange"``: whole poses (positions and
             rotations) in the current flange frame, so the model sees the part and its own motion
-            as the camera does (the current flange pose itself is given absolutely in both).
+            as the camera does (the current flange pose itself is given absolutely in both);
+            ``"object"``: the flange's axes, centred on the part's last observed position, so the
+            targets are where the camera should be *relative to the part* (about the viewing
+            distance away, along the viewing direction) rather than a step from where it is: a
+            bias in the model then offsets the view instead of accumulating as drift (the part's
+            current position is given absolutely, the flange's relative to it). Its action
+            positions are ~0.2-0.5 m, so ``action_translation_scale`` must be >= 0.5 m to stay
+            inside the sampler's [-1, 1] clip range.
         executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
             (must equal ``n_action_steps``, the length of LeRobot's action queue).
         use_ema: keep an exponential moving average of the weights while training (as the
@@ -89,13 +96,17 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"{name} must be > 0 (or None for the legacy scaling), got {v}")
-        if self.action_rotation_scale is not None and self.relative_frame != "flange":
+        if self.action_rotation_scale is not None and self.relative_frame == "translation":
             raise ValueError("action_rotation_scale scales the action's rotation relative to the current flange: "
-                             "it needs relative_frame='flange'")
-        if self.relative_frame not in ("translation", "flange"):
+                             "it needs relative_frame='flange' or 'object'")
+        if self.relative_frame not in ("translation", "flange", "object"):
             raise ValueError(f"relative_frame must be 'translation' (positions relative to the current flange, "
-                             f"base-frame axes, absolute R6D) or 'flange' (whole poses in the current flange "
-                             f"frame), got {self.relative_frame!r}")
+                             f"base-frame axes, absolute R6D), 'flange' (whole poses in the current flange "
+                             f"frame) or 'object' (the flange's axes at the part's position), got {self.relative_frame!r}")
+        if self.relative_frame == "object" and self.action_position_scale < 0.5:
+            raise ValueError(f"relative_frame='object' puts the action positions ~0.2-0.5 m from the part: "
+                             f"action_translation_scale must be >= 0.5 m (the sampler clips to [-1, 1]), "
+                             f"got {self.action_position_scale}")
         if not 0.0 < self.ema_power <= 1.0 or not 0.0 <= self.ema_max_decay < 1.0:
             raise ValueError(f"EMA warm-up needs 0 < ema_power <= 1 and 0 <= ema_max_decay < 1, got "
                              f"ema_power={self.ema_power}, ema_max_decay={self.ema_max_decay}")

@@ -33,15 +33,23 @@ def matrix_to_r6d_torch(R: Tensor) -> Tensor:
 
 class ActivePoseDiffusionModel(DiffusionModel):
     """:class:`DiffusionModel` whose inputs and outputs are poses relative to the current flange
-    (``config.relative_frame``: its position only, or its whole SE(3) frame)."""
+    (``config.relative_frame``: its position only, or its whole SE(3) frame) or to the part's
+    current position in the flange's axes (``"object"``)."""
 
     config: ActivePoseDiffusionConfig
 
-    def _reference(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        """``(p_ref (B, 3), R_ref (B, 3, 3))``: the current flange position and the rotation of the
-        model's axes (the flange's own for ``relative_frame="flange"``, else the base frame's)."""
-        ref = state[:, -1, :3]
-        if self.config.relative_frame == "flange":
+    def _reference(self, state: Tensor, env_state: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(p_ref (B, 3), R_ref (B, 3, 3))``: the origin of the model's frame (the current flange
+        position, or for ``relative_frame="object"`` the part's last observed position, from
+        ``env_state``) and the rotation of its axes (the flange's own for ``"flange"`` and
+        ``"object"``, else the base frame's)."""
+        if self.config.relative_frame == "object":
+            if env_state is None:
+                raise ValueError("relative_frame='object' needs the environment state (the part's pose)")
+            ref = env_state[:, -1, :3]
+        else:
+            ref = state[:, -1, :3]
+        if self.config.relative_frame in ("flange", "object"):
             R = r6d_to_matrix_torch(state[:, -1, 3:9])
         else:
             R = torch.eye(3, dtype=state.dtype, device=state.device).expand(len(state), 3, 3)
@@ -55,7 +63,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
         Rt = R.transpose(-1, -2)[:, None]
         scale = cfg.action_position_scale if action else cfg.translation_scale
         out[..., :3] = (Rt @ (x[..., :3] - ref[:, None])[..., None])[..., 0] / scale
-        if cfg.relative_frame == "flange":
+        if cfg.relative_frame in ("flange", "object"):
             out[..., 3:9] = matrix_to_r6d_torch(Rt @ r6d_to_matrix_torch(x[..., 3:9]))
             if action and cfg.action_rotation_scale is not None:
                 out[..., 3:9] = (out[..., 3:9] - self._identity_r6d(x)) / cfg.action_rotation_scale
@@ -70,7 +78,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
         cfg = self.config
         out = x.clone()
         out[..., :3] = (R[:, None] @ (x[..., :3] * cfg.action_position_scale)[..., None])[..., 0] + ref[:, None]
-        if cfg.relative_frame == "flange":
+        if cfg.relative_frame in ("flange", "object"):
             r6d = x[..., 3:9]
             if cfg.action_rotation_scale is not None:
                 r6d = r6d * cfg.action_rotation_scale + self._identity_r6d(x)
@@ -81,8 +89,10 @@ class ActivePoseDiffusionModel(DiffusionModel):
         """Express ``batch`` (raw poses, ``(B, n_obs, .)`` histories, optional ``(B, horizon, 9)``
         action) in the model's frame; returns it and the reference positions ``p_e^t`` ``(B, 3)``.
 
-        The current flange frame itself (identity in its own frame) is replaced by where it is:
-        its position centred on ``workspace_center`` and scaled, and its absolute R6D."""
+        The frame's own origin (zero in its own frame) is replaced by where it is: the current
+        flange position (``"translation"``, ``"flange"``) or the part's (``"object"``) centred on
+        ``workspace_center`` and scaled; the current flange's rotation (the identity in its own
+        axes) by its absolute R6D."""
         out, ref, _ = self._in_model_frame(batch)
         return out, ref
 
@@ -90,15 +100,20 @@ class ActivePoseDiffusionModel(DiffusionModel):
         """:meth:`to_model_frame` plus the reference axes ``R_ref`` ``(B, 3, 3)``."""
         cfg = self.config
         state = batch[OBS_STATE]
-        ref, R = self._reference(state)
+        ref, R = self._reference(state, batch.get(OBS_ENV_STATE))
         center = torch.as_tensor(cfg.workspace_center, dtype=state.dtype, device=state.device)
         out = dict(batch)
         st = self._to_ref(state, ref, R)
-        st[:, -1, :3] = (ref - center) / cfg.translation_scale
+        origin = (ref - center) / cfg.translation_scale
+        if cfg.relative_frame != "object":
+            st[:, -1, :3] = origin
         st[:, -1, 3:9] = state[:, -1, 3:9]
         out[OBS_STATE] = st
         if OBS_ENV_STATE in batch:
-            out[OBS_ENV_STATE] = self._to_ref(batch[OBS_ENV_STATE], ref, R)
+            env = self._to_ref(batch[OBS_ENV_STATE], ref, R)
+            if cfg.relative_frame == "object":  # the flange is seen from the part: where the part is
+                env[:, -1, :3] = origin
+            out[OBS_ENV_STATE] = env
         if ACTION in batch:
             out[ACTION] = self._to_ref(batch[ACTION], ref, R, action=True)
         return out, ref, R
