@@ -62,10 +62,14 @@ def make_policy(method: str, env, job: dict | None = None):
 
         ckpt = str((job or {}).get("checkpoint") or DEFAULT_CHECKPOINT)
         n = int((job or {}).get("tracker_samples", 1))
-        if (ckpt, n) not in _TRACKERS:
+        steps = (job or {}).get("inference_steps")
+        combine = (job or {}).get("combine", "mean")
+        key = (ckpt, n, steps, combine)
+        if key not in _TRACKERS:
             torch.set_num_threads(1)  # one thread per worker process
-            _TRACKERS[(ckpt, n)] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n))
-        tracker = _TRACKERS[(ckpt, n)]
+            _TRACKERS[key] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n, inference_steps=steps,
+                                                                           combine=combine))
+        tracker = _TRACKERS[key]
         tracker.seed((job or {}).get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
     raise ValueError(f"unknown method {method!r}; choose from {sorted(METHOD_LABELS)}")
@@ -97,7 +101,8 @@ def run_one(job: dict) -> dict:
     return out
 
 
-def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 1) -> dict:
+def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 1,
+                    inference_steps: int | None = None) -> dict:
     """Inference latency (ms) of one diffusion-policy call (denoise ``samples`` horizons in one
     batch), ``threads`` torch threads."""
     import torch
@@ -107,7 +112,8 @@ def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, sampl
     from .common import time_calls
 
     torch.set_num_threads(threads)
-    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT, DiffusionTrackerConfig(n_samples=samples))
+    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT,
+                               DiffusionTrackerConfig(n_samples=samples, inference_steps=inference_steps))
     rng = np.random.default_rng(0)
     s = rng.normal(size=(5, 9)).astype(np.float32)
     e = rng.normal(size=(5, 10)).astype(np.float32)
@@ -162,6 +168,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
     ap.add_argument("--tracker-samples", type=int, default=1,
                     help="diffusion horizons averaged per call (DiffusionTrackerConfig.n_samples; 1 = the paper's)")
+    ap.add_argument("--combine", choices=["mean", "medoid"], default="mean",
+                    help="how --tracker-samples horizons become one (DiffusionTrackerConfig.combine)")
+    ap.add_argument("--inference-steps", type=int, default=None,
+                    help="DDIM steps per diffusion call (default: the checkpoint's, 10)")
     ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
                     help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
     ap.add_argument("--expert-alternatives", choices=["random", "ring"], default="random",
@@ -187,7 +197,11 @@ def main(argv: list[str] | None = None) -> None:
         if args.tracker_samples < 1:
             ap.error("--tracker-samples must be >= 1")
         if args.tracker_samples != 1:  # a different tracker: its own trials
-            ckpt_tag += f"|n{args.tracker_samples}"
+            ckpt_tag += f"|n{args.tracker_samples}" + ("|medoid" if args.combine == "medoid" else "")
+        if args.inference_steps is not None:
+            if args.inference_steps < 1:
+                ap.error("--inference-steps must be >= 1")
+            ckpt_tag += f"|ddim{args.inference_steps}"
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
@@ -197,6 +211,8 @@ def main(argv: list[str] | None = None) -> None:
          "method": m, "scenario": s, "object": o, "seed": args.seed + i,
          **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {}),
          **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {}),
+         **({"inference_steps": args.inference_steps} if m == "diffusion" and args.inference_steps is not None else {}),
+         **({"combine": args.combine} if m == "diffusion" and args.combine != "mean" else {}),
          **(expert_opts if m == "expert" else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
@@ -234,10 +250,11 @@ def main(argv: list[str] | None = None) -> None:
 
         ckpt = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT)
         per_call = [r["policy_ms_per_call"] for r in results if r["method"] == "diffusion" and "policy_ms_per_call" in r]
-        lat = measure_latency(str(ckpt), samples=args.tracker_samples)
-        n_h = "one horizon" if args.tracker_samples == 1 else f"{args.tracker_samples} horizons averaged"
+        lat = measure_latency(str(ckpt), samples=args.tracker_samples, inference_steps=args.inference_steps)
+        n_h = ("one horizon" if args.tracker_samples == 1 else
+               f"{args.tracker_samples} horizons, {'the medoid' if args.combine == 'medoid' else 'averaged'}")
         extra += (f"- diffusion tracker: checkpoint `{ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt}`; "
-                  f"inference latency per call (DDIM, 10 steps, {n_h}): median {lat['median_ms']:.1f} ms, "
+                  f"inference latency per call (DDIM, {args.inference_steps or 10} steps, {n_h}): median {lat['median_ms']:.1f} ms, "
                   f"p90 {lat['p90_ms']:.1f} ms over {lat['calls']} calls with {lat['threads']} torch threads "
                   f"(dedicated run after the trials); inside the trials (1 thread per worker, {args.workers} workers) "
                   f"median {np.median(per_call):.1f} ms per call, one call per k_h = 5 steps\n")

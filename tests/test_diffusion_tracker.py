@@ -195,6 +195,58 @@ def test_n_samples_averages_horizons_denoised_in_one_batch():
 
 
 @_NO_CKPT
+def test_medoid_combination_executes_one_consistent_sample_never_an_outlier():
+    """``combine="medoid"``: of the horizons sampled in one batch the tracker returns the one
+    closest to all the others, unchanged (a real sample, not an average); an outlying horizon is
+    never it."""
+    import torch
+
+    from policies.tracking.diffusion import ENV_KEY, STATE_KEY, medoid_costs
+
+    # Three horizons near each other and one 0.2 m away: the middle of the three is the medoid.
+    base = np.zeros((10, 9))
+    near = [base + np.r_[dx, 0, 0, np.zeros(6)] for dx in (0.0, 0.01, 0.02)]
+    outlier = base + np.r_[0.2, 0, 0, np.zeros(6)]
+    costs = medoid_costs(np.stack(near + [outlier]))
+    assert int(np.argmin(costs)) == 1 and int(np.argmax(costs)) == 3
+
+    rng = np.random.default_rng(6)
+    s = np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)).astype(np.float32)
+    e = np.c_[np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)), np.ones(5)].astype(np.float32)
+    med = DiffusionTracker(config=DiffusionTrackerConfig(n_samples=4, combine="medoid"), seed=7)
+    got = med.predict_horizon(s, e)
+    one = DiffusionTracker(seed=7)
+    batch = one.preprocessor({STATE_KEY: torch.from_numpy(s)[None].expand(4, -1, -1),
+                              ENV_KEY: torch.from_numpy(e)[None].expand(4, -1, -1)})
+    with torch.no_grad():
+        samples = one.policy.diffusion.sample_future({STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]},
+                                                     generator=torch.Generator().manual_seed(7))
+    samples = samples.numpy().astype(np.float64)
+    np.testing.assert_allclose(got, samples[int(np.argmin(medoid_costs(samples)))], atol=1e-6)
+    with pytest.raises(ValueError, match="combine"):
+        DiffusionTrackerConfig(combine="median")
+
+
+@_NO_CKPT
+def test_inference_steps_sets_the_ddim_steps_of_a_call():
+    """``inference_steps`` overrides the checkpoint's DDIM step count (the scheduler runs that many
+    steps per call); more than the training timesteps, or fewer than 1, is refused."""
+    rng = np.random.default_rng(8)
+    s = np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)).astype(np.float32)
+    e = np.c_[np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)), np.ones(5)].astype(np.float32)
+    default = DiffusionTracker(seed=1)
+    default.predict_horizon(s, e)
+    assert len(default.policy.diffusion.noise_scheduler.timesteps) == default.policy.config.num_inference_steps == 10
+    fine = DiffusionTracker(config=DiffusionTrackerConfig(inference_steps=25), seed=1)
+    fine.predict_horizon(s, e)
+    assert len(fine.policy.diffusion.noise_scheduler.timesteps) == 25
+    with pytest.raises(ValueError, match="training timesteps"):
+        DiffusionTracker(config=DiffusionTrackerConfig(inference_steps=101))
+    with pytest.raises(ValueError, match="inference_steps must be >= 1"):
+        DiffusionTrackerConfig(inference_steps=0)
+
+
+@_NO_CKPT
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
     """A held-out linear motion the shipped checkpoint tracks for all 200 steps (it does so in
     34 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""

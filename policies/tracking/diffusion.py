@@ -64,7 +64,11 @@ class DiffusionTrackerConfig:
     ``n_samples``: horizons denoised per call (one batch) and averaged (positions, and R6D
     re-orthonormalised) before the tail is taken -- 1 is the paper's single sample; more trade
     latency for less sampling jitter (the model's spread grows from ~9 mm at the first to
-    ~31 mm at the last predicted pose).
+    ~31 mm at the last predicted pose). ``combine``: how the ``n_samples`` horizons become one:
+    ``"mean"``, or ``"medoid"`` (the sampled horizon closest to all the others, summed position
+    distance over its poses: one consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per call
+    (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default); latency
+    grows linearly with it.
     """
 
     history: int = 5  # H
@@ -73,6 +77,8 @@ class DiffusionTrackerConfig:
     rotation_weight: float = 0.1
     device: str = "cpu"
     n_samples: int = 1
+    combine: str = "mean"
+    inference_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.history < 1:
@@ -84,6 +90,10 @@ class DiffusionTrackerConfig:
             raise ValueError(f"rotation_weight must be >= 0, got {self.rotation_weight}")
         if self.n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
+        if self.combine not in ("mean", "medoid"):
+            raise ValueError(f"combine must be 'mean' or 'medoid', got {self.combine!r}")
+        if self.inference_steps is not None and self.inference_steps < 1:
+            raise ValueError(f"inference_steps must be >= 1 (or None for the checkpoint's), got {self.inference_steps}")
 
 
 def _interp_pose(T0: NDArray, T1: NDArray, u: float) -> NDArray:
@@ -131,6 +141,14 @@ def receding_horizon_targets(T_current: NDArray, horizon: NDArray, executed_tail
     return np.stack(out)
 
 
+def medoid_costs(horizons: NDArray) -> NDArray:
+    """``(n,)``: for each of ``n`` sampled horizons ``(n, K, >=3)``, the sum over the other horizons of
+    their summed per-pose position distance to it (the medoid has the smallest)."""
+    p = np.asarray(horizons, dtype=float)[..., :3]
+    d = np.linalg.norm(p[:, None] - p[None, :], axis=-1).sum(axis=-1)  # (n, n)
+    return d.sum(axis=1)
+
+
 class DiffusionTracker:
     """A trained LeRobot diffusion policy executed as the paper's receding-horizon tracker.
 
@@ -163,6 +181,12 @@ class DiffusionTracker:
         self.policy.to(config.device)
         self.policy.eval()
         pc = self.policy.config
+        if config.inference_steps is not None:
+            train_steps = self.policy.diffusion.noise_scheduler.config.num_train_timesteps
+            if config.inference_steps > train_steps:
+                raise ValueError(f"inference_steps={config.inference_steps} exceeds the checkpoint's "
+                                 f"{train_steps} training timesteps")
+            self.policy.diffusion.num_inference_steps = config.inference_steps
         H, K = config.history, config.prediction_horizon
         if pc.n_obs_steps != H:
             raise ValueError(f"the checkpoint conditions on n_obs_steps={pc.n_obs_steps} frames, config.history={H}")
@@ -213,6 +237,8 @@ class DiffusionTracker:
         out = future.cpu().numpy().astype(np.float64)
         if n == 1:
             return out[0]
+        if self.config.combine == "medoid":
+            return out[int(np.argmin(medoid_costs(out)))]
         mean = out.mean(axis=0)  # R6D mean, re-orthonormalised (small spread: a good rotation mean)
         return pose_to_vec9(vec9_to_pose(mean))
 
@@ -257,5 +283,6 @@ class DiffusionTracker:
         return self._queue.popleft()
 
 
-__all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "checkpoint_digest", "receding_horizon_targets",
+__all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "checkpoint_digest", "medoid_costs",
+           "receding_horizon_targets",
            "tail_segment"]
