@@ -3,6 +3,7 @@
     python -m benchmarks.tracker_fit --dataset-root data/heldout --repo-id local/heldout
         [--checkpoint checkpoints/diffusion_tracker/pretrained_model ...] [--every 5] [--episodes N]
         [--seed 0] [--out benchmarks/results/tracker_fit.md]
+        [--ridge-train-root data/train --ridge-train-repo-id local/train]
 
 Closed-loop success (``benchmarks.tracking``) mixes how well the model fits the expert with how
 its errors compound. This measures the first: at every ``--every``-th frame ``t`` of each
@@ -13,6 +14,13 @@ recorded actions ``a[t .. t+K-1]`` (the expert's targets; ``a[t]`` is the target
 the first and the last predicted pose, next to how far the expert moves over the horizon.
 Use episodes the checkpoint was not trained on (seeds outside its demonstrations') for a
 held-out number, and its own demonstrations for the training fit.
+
+``--ridge-train-*`` adds how predictable the targets are from the policy's inputs at all: a
+ridge regression from the same ``H``-frame history (every pose in the current flange frame) to
+the ``K`` targets, fitted on that dataset (every 2nd frame) and scored like a checkpoint, beside
+"hold" (every target = the current flange pose, whose error at ``t+K`` is the expert's motion).
+A diffusion sample of a perfectly fitted model is expected at about sqrt(2) x the regression's
+error where the targets scatter around a mean.
 """
 
 from __future__ import annotations
@@ -67,6 +75,51 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
             "rot_last_p90_deg": p90[3], "expert_motion_mm": med[4], "seconds": time.perf_counter() - t0}
 
 
+def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Features ``(N, 19 H + 12)`` and targets ``(N, K, 9)`` of every ``every``-th window: the ``H``
+    flange and part poses (part validity included) and the ``K`` targets in the current flange
+    frame, plus the current flange pose (centred position, R6D) absolutely."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from activepose_envs.geometry import pose_to_vec9, vec9_to_pose
+
+    hf = LeRobotDataset(repo_id, root=root).hf_dataset.with_format("numpy")
+    st = vec9_to_pose(np.asarray(hf["observation.state"], dtype=np.float64))
+    es = np.asarray(hf["observation.environment_state"], dtype=np.float64)
+    eo = vec9_to_pose(es[:, :9])
+    ac = vec9_to_pose(np.asarray(hf["action"], dtype=np.float64))
+    ep = np.asarray(hf["episode_index"])
+    X, Y = [], []
+    for e in np.unique(ep):
+        idx = np.where(ep == e)[0]
+        for j in range(H - 1, len(idx) - K + 1, every):
+            inv = np.linalg.inv(st[idx[j]])
+            hist = idx[j - H + 1:j + 1]
+            f = [pose_to_vec9(inv @ st[hist]).ravel(), pose_to_vec9(inv @ eo[hist]).ravel(), es[hist, 9],
+                 pose_to_vec9(st[idx[j]]) - np.r_[0.35, -0.18, 0.48, np.zeros(6)], [1.0]]
+            X.append(np.concatenate(f))
+            Y.append(pose_to_vec9(inv @ ac[idx[j]:idx[j] + K]))
+    if not X:
+        raise ValueError(f"{root}: no episode is longer than H + K - 1 = {H + K - 1} frames")
+    return np.asarray(X), np.asarray(Y)
+
+
+def predictability(train: tuple[str, pathlib.Path], test: tuple[str, pathlib.Path], H: int = 5, K: int = 10,
+                   every: int = 10, regularisation: float = 1e-2) -> dict:
+    """Position errors (mm) at ``t+1`` and ``t+K`` on ``test`` of "hold" and of a ridge regression
+    fitted on ``train`` (``(repo_id, root)`` each); see the module docstring."""
+    Xtr, Ytr = _windows(train[1], train[0], H, K, 2)
+    Xte, Yte = _windows(test[1], test[0], H, K, every)
+    A = Xtr.T @ Xtr + regularisation * np.eye(Xtr.shape[1])
+    W = np.linalg.solve(A, Xtr.T @ Ytr[..., :3].reshape(len(Ytr), -1))
+    out = {"windows": len(Xte), "train_windows": len(Xtr)}
+    for name, P in (("hold", np.zeros_like(Yte[..., :3])), ("ridge", (Xte @ W).reshape(len(Xte), K, 3))):
+        d = np.linalg.norm(P - Yte[..., :3], axis=-1) * 1e3
+        out[name] = {"pos_first_mm": float(np.median(d[:, 0])), "pos_last_mm": float(np.median(d[:, -1])),
+                     "pos_last_p90_mm": float(np.percentile(d[:, -1], 90)), "mse_mm2": float(np.mean(d ** 2))}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset-root", type=pathlib.Path, required=True)
@@ -77,7 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
     ap.add_argument("--seed", type=int, default=0, help="the diffusion sampling noise")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="also write this markdown table")
+    ap.add_argument("--ridge-train-root", type=pathlib.Path, default=None,
+                    help="also score a ridge regression fitted on this dataset (how predictable the targets are)")
+    ap.add_argument("--ridge-train-repo-id", default=None)
     args = ap.parse_args(argv)
+    if (args.ridge_train_root is None) != (args.ridge_train_repo_id is None):
+        ap.error("--ridge-train-root and --ridge-train-repo-id go together")
     if args.every < 1:
         ap.error("--every must be >= 1")
     if args.episodes is not None and args.episodes < 1:
@@ -87,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     from policies.tracking.diffusion import DEFAULT_CHECKPOINT
 
     results = []
-    for ckpt in args.checkpoint or [str(DEFAULT_CHECKPOINT)]:
+    for ckpt in args.checkpoint if args.checkpoint is not None else [] if args.ridge_train_root else [str(DEFAULT_CHECKPOINT)]:
         try:
             res = fit_errors(ckpt, args.repo_id, args.dataset_root, args.every, args.episodes, args.seed)
         except (FileNotFoundError, ValueError) as e:
@@ -102,6 +160,16 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| `{r['checkpoint']}` | {r['digest']} | {r['episodes']} | {r['windows']} | {r['pos_first_mm']:.1f} "
                      f"| {r['pos_last_mm']:.1f} | {r['pos_last_p90_mm']:.1f} | {r['rot_first_deg']:.2f} "
                      f"| {r['rot_last_deg']:.2f} | {r['rot_last_p90_deg']:.2f} | {r['expert_motion_mm']:.1f} |")
+    if args.ridge_train_root is not None:
+        if not (args.ridge_train_root / "meta" / "info.json").is_file():
+            ap.error(f"{args.ridge_train_root} is not a LeRobot dataset (no meta/info.json)")
+        pr = predictability((args.ridge_train_repo_id, args.ridge_train_root), (args.repo_id, args.dataset_root),
+                            every=args.every)
+        for name, label in (("hold", "hold (targets = the current flange pose)"),
+                            ("ridge", f"ridge regression fitted on `{args.ridge_train_root}` ({pr['train_windows']} windows)")):
+            r = pr[name]
+            lines.append(f"| {label} | - | - | {pr['windows']} | {r['pos_first_mm']:.1f} | {r['pos_last_mm']:.1f} "
+                         f"| {r['pos_last_p90_mm']:.1f} | - | - | - | - |")
     table = "\n".join(lines)
     print(table)
     if args.out is not None:

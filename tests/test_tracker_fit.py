@@ -43,3 +43,33 @@ def test_fit_compares_the_predicted_horizon_with_the_recorded_targets(tmp_path):
         tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", tmp_path / "d", episodes=0)
     with pytest.raises(SystemExit):  # not a dataset: an argparse error naming it
         tracker_fit.main(["--dataset-root", str(tmp_path), "--repo-id", "local/x"])
+
+
+def test_predictability_scores_hold_and_a_regression_on_the_same_windows(tmp_path):
+    """"hold" at t+K is the expert's motion over the horizon (as fit_errors reports it); the ridge
+    regression, fitted on the dataset it is scored on, fits its targets no worse than hold."""
+    from benchmarks import tracker_fit
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from policies.teleop.dataset import TASKS, DemoRecorder
+
+    env = gym.make("ActivePose/TrackLinear-v0", config=TrackingConfig(n_steps=60))
+    rec = DemoRecorder(tmp_path / "d", "local/d", image_size=None)
+    for seed in (1, 2):
+        rec.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS["linear"], keep_failed=True)
+    rec.finalize()
+    env.close()
+    res = tracker_fit.predictability(("local/d", tmp_path / "d"), ("local/d", tmp_path / "d"), every=2)
+    ds = LeRobotDataset("local/d", root=tmp_path / "d")
+    lengths = np.bincount(np.asarray(ds.hf_dataset["episode_index"]))
+    assert res["windows"] == res["train_windows"] == sum(len(range(4, n - 10 + 1, 2)) for n in lengths)
+    n0 = int(lengths[0])
+    st = np.stack([ds[i]["observation.state"].numpy() for i in range(n0)]).astype(float)
+    ac = np.stack([ds[i]["action"].numpy() for i in range(n0)]).astype(float)
+    moves = [np.linalg.norm(vec9_to_pose(ac[t + 9])[:3, 3] - vec9_to_pose(st[t])[:3, 3]) * 1e3
+             for t in range(4, n0 - 9, 2)]
+    assert res["hold"]["pos_last_p90_mm"] >= res["hold"]["pos_last_mm"] > 0
+    assert res["ridge"]["mse_mm2"] <= res["hold"]["mse_mm2"]
+    assert np.isfinite(res["ridge"]["pos_first_mm"])
+    # the first episode's windows alone: hold at t+K is its expert motion
+    single = tracker_fit._windows(tmp_path / "d", "local/d", 5, 10, 2)[1][:len(moves)]
+    np.testing.assert_allclose(np.linalg.norm(single[:, -1, :3], axis=-1) * 1e3, moves, rtol=1e-4, atol=1e-3)
