@@ -61,14 +61,14 @@ class DiffusionTrackerConfig:
 
     ``rotation_weight`` (m/rad) weighs rotation against translation in the arc length that
     time-parameterises the executed segment; ``device`` is where the model runs.
-    ``n_samples``: horizons denoised per call (one batch) and averaged (positions, and R6D
-    re-orthonormalised) before the tail is taken -- 1 is the paper's single sample; more trade
-    latency for less sampling jitter (the model's spread grows from ~9 mm at the first to
-    ~31 mm at the last predicted pose). ``combine``: how the ``n_samples`` horizons become one:
-    ``"mean"``, or ``"medoid"`` (the sampled horizon closest to all the others, summed position
-    distance over its poses: one consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per call
-    (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default); latency
-    grows linearly with it.
+    ``n_samples``: horizons denoised per call (one batch), combined before the tail is taken --
+    1 is the paper's single sample; more trade latency for less sampling jitter (the model's
+    spread grows from ~9 mm at the first to ~31 mm at the last predicted pose). ``combine``: how
+    they become one: ``"mean"`` (positions, and R6D re-orthonormalised) or ``"medoid"`` (the
+    sampled horizon closest to all the others, summed position distance over its poses: one
+    consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per
+    call (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default);
+    latency grows linearly with it.
     """
 
     history: int = 5  # H

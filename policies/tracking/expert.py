@@ -5,9 +5,9 @@ What it knows that a policy does not (all read from the env, documented as privi
 * the object's true pose now and, with ``anticipation="plan"``, its planned motion
   ``lookahead`` seconds ahead (``env._motion``, the manipulation arm's plan), so it
   anticipates motion and keeps moving through occlusions instead of waiting for the
-  tracker. With ``anticipation="history"`` it extrapolates the part's observed motion
-  instead (its mean velocity over the last ``history_frames`` frames, as a teleoperator
-  watching the part would): what the tracker policy sees, so a policy can learn it;
+  tracker. With ``anticipation="history"`` it extrapolates the part's past motion instead
+  (its mean velocity over the last ``history_frames`` true positions, as a teleoperator
+  watching the part would): the motion the tracker policy observes, not the plan ahead;
 * the visibility model of the scene (which viewing directions are hidden by the hand,
   the arm or the occluder), so it picks unoccluded viewpoints and re-acquires after an
   occlusion.
@@ -19,8 +19,9 @@ with the visibility model and the camera IK and moves towards the best (more vis
 reachable, close to the current one). The alternatives are random perturbations of the
 current direction (``alternatives="random"``) or a fixed ring of ``n_alternatives``
 directions ``ring_angle_deg`` around it (``"ring"``): the same state then gives the same
-choice, so the demonstrations are a function of the state. The camera looks at the object; motion per step is
-capped (smooth), and the env's IK executes it within the joint velocity limits.
+choice, so the demonstrations are a function of the state. The camera looks at the object;
+motion per step is capped (smooth), and the env's IK executes it within the joint velocity
+limits.
 """
 
 from __future__ import annotations
