@@ -87,7 +87,7 @@ class ActivePoseDiffusionModel(DiffusionModel):
 
     def to_model_frame(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
         """Express ``batch`` (raw poses, ``(B, n_obs, .)`` histories, optional ``(B, horizon, 9)``
-        action) in the model's frame; returns it and the reference positions ``p_e^t`` ``(B, 3)``.
+        action) in the model's frame; returns it and the frame's origins ``(B, 3)`` (``p_e^t``, or the part's).
 
         The frame's own origin (zero in its own frame) is replaced by where it is: the current
         flange position (``"translation"``, ``"flange"``) or the part's (``"object"``) centred on
