@@ -34,37 +34,49 @@ import numpy as np
 from benchmarks.common import provenance
 
 
+def _load(repo_id: str, root: pathlib.Path) -> dict[str, np.ndarray]:
+    """The recorded ``state``, ``env`` (environment state), ``action`` and ``episode`` columns."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    hf = LeRobotDataset(repo_id, root=root).hf_dataset.with_format("numpy")
+    return {"state": np.asarray(hf["observation.state"], dtype=np.float64),
+            "env": np.asarray(hf["observation.environment_state"], dtype=np.float64),
+            "action": np.asarray(hf["action"], dtype=np.float64),
+            "episode": np.asarray(hf["episode_index"])}
+
+
+def _window_rows(episode: np.ndarray, H: int, K: int, every: int, episodes=None):
+    """``(history rows (H,), t row, target rows (K,))`` of every ``every``-th window of each episode
+    (of the ``episodes`` given, default all) that has ``H`` frames before and ``K`` targets from ``t``."""
+    for e in np.unique(episode) if episodes is None else episodes:
+        idx = np.where(episode == e)[0]
+        for j in range(H - 1, len(idx) - K + 1, every):
+            yield idx[j - H + 1:j + 1], idx[j], idx[j:j + K]
+
+
 def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5,
                episodes: int | None = None, seed: int = 0) -> dict:
     """Open-loop errors of ``checkpoint`` on the dataset (see the module docstring)."""
     import torch
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from activepose_envs.geometry import rotation_log, vec9_to_pose
     from policies.tracking.diffusion import DiffusionTracker, checkpoint_digest
 
     tracker = DiffusionTracker(checkpoint, seed=seed)
     H, K = tracker.config.history, tracker.config.prediction_horizon
-    ds = LeRobotDataset(repo_id, root=root)
-    hf = ds.hf_dataset.with_format("numpy")
-    st = np.asarray(hf["observation.state"], dtype=np.float64)
-    es = np.asarray(hf["observation.environment_state"], dtype=np.float64)
-    ac = np.asarray(hf["action"], dtype=np.float64)
-    ep = np.asarray(hf["episode_index"])
-    chosen = np.unique(ep)[:episodes]
+    d = _load(repo_id, root)
+    st, es, ac = d["state"], d["env"], d["action"]
+    chosen = np.unique(d["episode"])[:episodes]
     rows = []
     t0 = time.perf_counter()
     with torch.no_grad():
-        for e in chosen:
-            idx = np.where(ep == e)[0]
-            for j in range(H - 1, len(idx) - K + 1, every):
-                hist = idx[j - H + 1:j + 1]
-                P = vec9_to_pose(tracker.predict_horizon(st[hist], es[hist]))
-                T = vec9_to_pose(ac[idx[j]:idx[j] + K])
-                dp = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3
-                dr = np.degrees([np.linalg.norm(rotation_log(a[:3, :3].T @ b[:3, :3])) for a, b in zip(P, T)])
-                move = np.linalg.norm(T[-1, :3, 3] - vec9_to_pose(st[idx[j]])[:3, 3]) * 1e3
-                rows.append((dp[0], dp[-1], dr[0], dr[-1], move))
+        for hist, t, targets in _window_rows(d["episode"], H, K, every, chosen):
+            P = vec9_to_pose(tracker.predict_horizon(st[hist], es[hist]))
+            T = vec9_to_pose(ac[targets])
+            dp = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3
+            dr = np.degrees([np.linalg.norm(rotation_log(a[:3, :3].T @ b[:3, :3])) for a, b in zip(P, T)])
+            move = np.linalg.norm(T[-1, :3, 3] - vec9_to_pose(st[t])[:3, 3]) * 1e3
+            rows.append((dp[0], dp[-1], dr[0], dr[-1], move))
     if not rows:
         raise ValueError(f"{root}: no (selected) episode is longer than H + K - 1 = {H + K - 1} frames")
     r = np.asarray(rows)
@@ -78,27 +90,22 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
 def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int) -> tuple[np.ndarray, np.ndarray]:
     """Features ``(N, 19 H + 12)`` and targets ``(N, K, 9)`` of every ``every``-th window: the ``H``
     flange and part poses (part validity included) and the ``K`` targets in the current flange
-    frame, plus the current flange pose (centred position, R6D) absolutely."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    frame, plus the current flange pose (position centred on the plugin's ``workspace_center``,
+    R6D) absolutely."""
+    from activepose_envs.geometry import invert, pose_to_vec9, vec9_to_pose
+    from policies.tracking.lerobot_policy import ActivePoseDiffusionConfig
 
-    from activepose_envs.geometry import pose_to_vec9, vec9_to_pose
-
-    hf = LeRobotDataset(repo_id, root=root).hf_dataset.with_format("numpy")
-    st = vec9_to_pose(np.asarray(hf["observation.state"], dtype=np.float64))
-    es = np.asarray(hf["observation.environment_state"], dtype=np.float64)
-    eo = vec9_to_pose(es[:, :9])
-    ac = vec9_to_pose(np.asarray(hf["action"], dtype=np.float64))
-    ep = np.asarray(hf["episode_index"])
+    d = _load(repo_id, root)
+    st, es = vec9_to_pose(d["state"]), d["env"]
+    eo, ac = vec9_to_pose(es[:, :9]), vec9_to_pose(d["action"])
+    center = np.r_[ActivePoseDiffusionConfig.workspace_center, np.zeros(6)]
     X, Y = [], []
-    for e in np.unique(ep):
-        idx = np.where(ep == e)[0]
-        for j in range(H - 1, len(idx) - K + 1, every):
-            inv = np.linalg.inv(st[idx[j]])
-            hist = idx[j - H + 1:j + 1]
-            f = [pose_to_vec9(inv @ st[hist]).ravel(), pose_to_vec9(inv @ eo[hist]).ravel(), es[hist, 9],
-                 pose_to_vec9(st[idx[j]]) - np.r_[0.35, -0.18, 0.48, np.zeros(6)], [1.0]]
-            X.append(np.concatenate(f))
-            Y.append(pose_to_vec9(inv @ ac[idx[j]:idx[j] + K]))
+    for hist, t, targets in _window_rows(d["episode"], H, K, every):
+        inv = invert(st[t])
+        f = [pose_to_vec9(inv @ st[hist]).ravel(), pose_to_vec9(inv @ eo[hist]).ravel(), es[hist, 9],
+             pose_to_vec9(st[t]) - center, [1.0]]
+        X.append(np.concatenate(f))
+        Y.append(pose_to_vec9(inv @ ac[targets]))
     if not X:
         raise ValueError(f"{root}: no episode is longer than H + K - 1 = {H + K - 1} frames")
     return np.asarray(X), np.asarray(Y)
@@ -140,12 +147,16 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--every must be >= 1")
     if args.episodes is not None and args.episodes < 1:
         ap.error("--episodes must be >= 1")
-    if not (args.dataset_root / "meta" / "info.json").is_file():
-        ap.error(f"{args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
+    for root in (args.dataset_root, args.ridge_train_root):
+        if root is not None and not (root / "meta" / "info.json").is_file():
+            ap.error(f"{root} is not a LeRobot dataset (no meta/info.json)")
     from policies.tracking.diffusion import DEFAULT_CHECKPOINT
 
+    checkpoints = args.checkpoint
+    if checkpoints is None:  # the shipped one, unless only the regression was asked for
+        checkpoints = [] if args.ridge_train_root is not None else [str(DEFAULT_CHECKPOINT)]
     results = []
-    for ckpt in args.checkpoint if args.checkpoint is not None else [] if args.ridge_train_root else [str(DEFAULT_CHECKPOINT)]:
+    for ckpt in checkpoints:
         try:
             res = fit_errors(ckpt, args.repo_id, args.dataset_root, args.every, args.episodes, args.seed)
         except (FileNotFoundError, ValueError) as e:
@@ -161,8 +172,6 @@ def main(argv: list[str] | None = None) -> int:
                      f"| {r['pos_last_mm']:.1f} | {r['pos_last_p90_mm']:.1f} | {r['rot_first_deg']:.2f} "
                      f"| {r['rot_last_deg']:.2f} | {r['rot_last_p90_deg']:.2f} | {r['expert_motion_mm']:.1f} |")
     if args.ridge_train_root is not None:
-        if not (args.ridge_train_root / "meta" / "info.json").is_file():
-            ap.error(f"{args.ridge_train_root} is not a LeRobot dataset (no meta/info.json)")
         pr = predictability((args.ridge_train_repo_id, args.ridge_train_root), (args.repo_id, args.dataset_root),
                             every=args.every)
         for name, label in (("hold", "hold (targets = the current flange pose)"),

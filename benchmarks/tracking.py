@@ -45,6 +45,7 @@ _TRACKERS: dict = {}
 def make_policy(method: str, env, job: dict | None = None):
     from policies.tracking import PoseServoPolicy, ScriptedExpert, WorldCameraPolicy
 
+    job = job or {}
     if method == "pose_servo":
         return PoseServoPolicy()
     if method == "world_camera":
@@ -52,7 +53,6 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "expert":
         from policies.tracking.expert import ExpertConfig
 
-        job = job or {}
         return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
                                                 alternatives=job.get("expert_alternatives", "random")))
     if method == "diffusion":
@@ -60,17 +60,17 @@ def make_policy(method: str, env, job: dict | None = None):
 
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig
 
-        ckpt = str((job or {}).get("checkpoint") or DEFAULT_CHECKPOINT)
-        n = int((job or {}).get("tracker_samples", 1))
-        steps = (job or {}).get("inference_steps")
-        combine = (job or {}).get("combine", "mean")
+        ckpt = str(job.get("checkpoint") or DEFAULT_CHECKPOINT)
+        n = int(job.get("tracker_samples", 1))
+        steps = job.get("inference_steps")
+        combine = job.get("combine", "mean")
         key = (ckpt, n, steps, combine)
         if key not in _TRACKERS:
             torch.set_num_threads(1)  # one thread per worker process
             _TRACKERS[key] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n, inference_steps=steps,
                                                                            combine=combine))
         tracker = _TRACKERS[key]
-        tracker.seed((job or {}).get("seed", 0))  # paired, reproducible sampling noise per trial
+        tracker.seed(job.get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
     raise ValueError(f"unknown method {method!r}; choose from {sorted(METHOD_LABELS)}")
 
