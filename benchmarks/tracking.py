@@ -64,11 +64,13 @@ def make_policy(method: str, env, job: dict | None = None):
         n = int(job.get("tracker_samples", 1))
         steps = job.get("inference_steps")
         combine = job.get("combine", "mean")
-        key = (ckpt, n, steps, combine)
+        execute, k_h = job.get("execute", "tail"), int(job.get("executed_tail", 5))
+        key = (ckpt, n, steps, combine, execute, k_h)
         if key not in _TRACKERS:
             torch.set_num_threads(1)  # one thread per worker process
             _TRACKERS[key] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n, inference_steps=steps,
-                                                                           combine=combine))
+                                                                           combine=combine, execute=execute,
+                                                                           executed_tail=k_h))
         tracker = _TRACKERS[key]
         tracker.seed(job.get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
@@ -172,10 +174,13 @@ def main(argv: list[str] | None = None) -> None:
                     help="how --tracker-samples horizons become one (DiffusionTrackerConfig.combine)")
     ap.add_argument("--inference-steps", type=int, default=None,
                     help="DDIM steps per diffusion call (default: the checkpoint's, 10)")
+    ap.add_argument("--execute", choices=["tail", "prefix"], default="tail",
+                    help="diffusion: execute the last k_h predicted poses (the paper's) or the first k_h")
+    ap.add_argument("--executed-tail", type=int, default=5, help="diffusion: k_h, poses executed per call")
     ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
                     help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
-    ap.add_argument("--expert-alternatives", choices=["random", "ring"], default="random",
-                    help="expert: random alternative viewing directions or a fixed ring")
+    ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
+                    help="expert: random alternative viewing directions, a fixed ring, or the ring score-weighted every step")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -202,6 +207,10 @@ def main(argv: list[str] | None = None) -> None:
             if args.inference_steps < 1:
                 ap.error("--inference-steps must be >= 1")
             ckpt_tag += f"|ddim{args.inference_steps}"
+        if not 1 <= args.executed_tail <= 10:
+            ap.error("--executed-tail must be in [1, K=10]")
+        if (args.execute, args.executed_tail) != ("tail", 5):
+            ckpt_tag += f"|{args.execute}{args.executed_tail}"
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
@@ -213,6 +222,8 @@ def main(argv: list[str] | None = None) -> None:
          **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {}),
          **({"inference_steps": args.inference_steps} if m == "diffusion" and args.inference_steps is not None else {}),
          **({"combine": args.combine} if m == "diffusion" and args.combine != "mean" else {}),
+         **({"execute": args.execute, "executed_tail": args.executed_tail}
+            if m == "diffusion" and (args.execute, args.executed_tail) != ("tail", 5) else {}),
          **(expert_opts if m == "expert" else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]

@@ -81,10 +81,50 @@ def test_history_anticipation_extrapolates_the_observed_motion():
     env.close()
 
 
+def _label_jumps(alternatives: str) -> list[float]:
+    """Per step of an occluded episode (where the direction choices matter), how far the expert's
+    label moves when the part is 1 mm higher (mm); fails if the expert loses the part."""
+    env = gym.make("ActivePose/TrackOcclusion-v0", object="flange")
+    u = env.unwrapped
+    obs, info = env.reset(seed=4)
+    expert = ScriptedExpert(env, ExpertConfig(anticipation="history", alternatives=alternatives))
+    expert.reset(obs, info)
+    body = u.ids.object_body
+    jumps = []
+    for k in range(120):
+        twin = copy.copy(expert)
+        twin._past = copy.copy(expert._past)
+        act = expert.act(obs)
+        saved = u.data.xpos[body].copy()
+        u.data.xpos[body] += np.array([0.0, 0.0, 0.001])
+        try:
+            act_twin = twin.act(obs)
+        finally:
+            u.data.xpos[body] = saved
+        jumps.append(1e3 * float(np.linalg.norm(act_twin[:3] - act[:3])))
+        obs, _, term, _, info = env.step(act)
+        assert not term, f"the {alternatives} expert lost the part at step {k}: {info}"
+    env.close()
+    return jumps
+
+
+def test_soft_expert_labels_move_continuously_with_the_state():
+    """``alternatives="soft"`` weighs its ring by the scores every step instead of taking an
+    argmax every ``replan_every`` steps: a 1 mm change of where the part is moves every label of an
+    occluded episode by a few mm (x2.5 from extrapolating the part's velocity), where the ring's
+    argmax jumps by centimetres at a switch; both keep the part in view."""
+    soft, ring = _label_jumps("soft"), _label_jumps("ring")
+    assert max(soft) < 10.0, f"a 1 mm change moved a soft label by {max(soft):.1f} mm"
+    assert max(ring) > 20.0  # the argmax's discontinuity is real on this episode (the test can fail)
+    assert np.median(soft) < 4.0
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"anticipation": "oracle"}, "anticipation must be"),
     ({"alternatives": "grid"}, "alternatives must be"),
     ({"history_frames": 1}, "history_frames must be >= 2"),
+    ({"soft_temperature": 0.0}, "soft_temperature must be > 0"),
+    ({"soft_gain": 1.5}, "soft_gain must be in"),
     ({"lookahead": -0.1}, "lookahead must be >= 0"),
 ])
 def test_bad_expert_config_is_explained(kwargs, match):

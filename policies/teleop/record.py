@@ -74,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
                     help="the expert aims ahead on the manipulation plan (privileged) or on the part's "
                          "observed motion (learnable from the policy's inputs)")
-    ap.add_argument("--expert-alternatives", choices=["random", "ring"], default="random",
-                    help="the expert's alternative viewing directions: random, or a fixed ring (deterministic)")
+    ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
+                    help="the expert's alternative viewing directions: random, a fixed ring (deterministic), "
+                         "or soft (the ring scored every step, score-weighted: labels continuous in the state)")
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,

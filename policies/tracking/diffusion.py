@@ -68,7 +68,10 @@ class DiffusionTrackerConfig:
     sampled horizon closest to all the others, summed position distance over its poses: one
     consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per
     call (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default);
-    latency grows linearly with it.
+    latency grows linearly with it. ``execute``: ``"tail"`` (the paper's Alg. 2: the path through
+    the last ``k_h`` poses, so the camera reaches ``bTe^{t+K}`` after ``k_h`` steps, ``K - k_h``
+    steps ahead of the demonstrations' timing) or ``"prefix"`` (Diffusion Policy's and LeRobot's
+    default: the first ``k_h`` poses, each at the step it was predicted for).
     """
 
     history: int = 5  # H
@@ -79,6 +82,7 @@ class DiffusionTrackerConfig:
     n_samples: int = 1
     combine: str = "mean"
     inference_steps: int | None = None
+    execute: str = "tail"
 
     def __post_init__(self) -> None:
         if self.history < 1:
@@ -92,6 +96,9 @@ class DiffusionTrackerConfig:
             raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
         if self.combine not in ("mean", "medoid"):
             raise ValueError(f"combine must be 'mean' or 'medoid', got {self.combine!r}")
+        if self.execute not in ("tail", "prefix"):
+            raise ValueError(f"execute must be 'tail' (the paper's last k_h poses) or 'prefix' (the first k_h), "
+                             f"got {self.execute!r}")
         if self.inference_steps is not None and self.inference_steps < 1:
             raise ValueError(f"inference_steps must be >= 1 (or None for the checkpoint's), got {self.inference_steps}")
 
@@ -277,8 +284,11 @@ class DiffusionTracker:
             states = np.stack([f[0] for f in self._hist])
             envs = np.stack([f[1] for f in self._hist])
             self.last_horizon = self.predict_horizon(states, envs)
-            targets = receding_horizon_targets(vec9_to_pose(frame[0]), self.last_horizon,
-                                               self.config.executed_tail, self.config.rotation_weight)
+            if self.config.execute == "prefix":
+                targets = self.last_horizon[:self.config.executed_tail]
+            else:
+                targets = receding_horizon_targets(vec9_to_pose(frame[0]), self.last_horizon,
+                                                   self.config.executed_tail, self.config.rotation_weight)
             self._queue.extend(targets)
         return self._queue.popleft()
 

@@ -19,7 +19,12 @@ with the visibility model and the camera IK and moves towards the best (more vis
 reachable, close to the current one). The alternatives are random perturbations of the
 current direction (``alternatives="random"``) or a fixed ring of ``n_alternatives``
 directions ``ring_angle_deg`` around it (``"ring"``): the same state then gives the same
-choice, so the demonstrations are a function of the state. The camera looks at the object;
+choice, so the demonstrations are a function of the state. With ``alternatives="soft"`` it
+scores the ring *every* step and turns (by ``soft_gain`` of the angle) towards the mean of the
+ring and the current direction weighted by ``exp((score - best) / soft_temperature)``: no
+re-planning phase and no argmax, so a small change of the state changes the label a little (the
+ring's argmax jumps by centimetres where two directions tie); ~2.5x the scoring cost of "ring".
+The camera looks at the object;
 motion per step is capped (smooth), and the env's IK executes it within the joint velocity
 limits.
 """
@@ -53,15 +58,21 @@ class ExpertConfig:
     max_dir_step: float = 0.12  # rad per step the viewing direction may turn
     anticipation: str = "plan"  # "plan" (privileged manipulation plan) or "history" (observed motion)
     history_frames: int = 5  # "history": frames of the part's past positions its velocity is taken over
-    alternatives: str = "random"  # "random" perturbations or a fixed "ring" around the current direction
-    ring_angle_deg: float = 25.0  # "ring": angle between the current direction and each alternative
+    alternatives: str = "random"  # "random" perturbations, a fixed "ring", or "soft" (ring every step, weighted)
+    ring_angle_deg: float = 25.0  # "ring"/"soft": angle between the current direction and each alternative
+    soft_temperature: float = 0.2  # "soft": score scale of the weights exp((score - best) / temperature)
+    soft_gain: float = 0.5  # "soft": share of the angle to the weighted direction turned per step
 
     def __post_init__(self) -> None:
         if self.anticipation not in ("plan", "history"):
             raise ValueError(f"anticipation must be 'plan' (the manipulation plan, privileged) or 'history' "
                              f"(extrapolate the observed motion), got {self.anticipation!r}")
-        if self.alternatives not in ("random", "ring"):
-            raise ValueError(f"alternatives must be 'random' or 'ring', got {self.alternatives!r}")
+        if self.alternatives not in ("random", "ring", "soft"):
+            raise ValueError(f"alternatives must be 'random', 'ring' or 'soft', got {self.alternatives!r}")
+        if self.soft_temperature <= 0:
+            raise ValueError(f"soft_temperature must be > 0, got {self.soft_temperature}")
+        if not 0 < self.soft_gain <= 1:
+            raise ValueError(f"soft_gain must be in (0, 1], got {self.soft_gain}")
         if self.history_frames < 2:
             raise ValueError(f"history_frames must be >= 2 (a velocity needs two positions), got {self.history_frames}")
         if self.lookahead < 0:
@@ -163,6 +174,23 @@ class ScriptedExpert:
             out.append(alt / np.linalg.norm(alt))
         return out
 
+    def _soft_direction(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray) -> NDArray:
+        """``"soft"``: the score-weighted mean of ``d`` and its ring, turned towards by ``soft_gain``.
+
+        Every step, no re-planning phase and no argmax: the chosen direction moves continuously
+        with the scores, so nearby states give nearby labels."""
+        cfg = self.config
+        dirs = [d, *self._alternatives(d)]
+        s = np.array([self._score_direction(a, p_cam_anchor, p_look) for a in dirs])
+        w = np.exp((s - s.max()) / cfg.soft_temperature)
+        m = (w[:, None] * np.asarray(dirs)).sum(axis=0)
+        m = m / max(float(np.linalg.norm(m)), 1e-9)
+        ang = float(np.arccos(np.clip(m @ d, -1, 1)))
+        axis = np.cross(d, m)
+        if ang < 1e-9 or np.linalg.norm(axis) < 1e-12:
+            return d
+        return axis_angle_to_matrix(axis, cfg.soft_gain * ang) @ d
+
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
         if self._dir is None:
             raise RuntimeError("ScriptedExpert.reset(obs, info) must be called first")
@@ -183,12 +211,15 @@ class ScriptedExpert:
         horiz = d[:2] / max(np.linalg.norm(d[:2]), 1e-6)
         el += cfg.elevation_pull * (np.radians(cfg.preferred_elevation_deg) - el)
         d = np.r_[np.cos(el) * horiz, np.sin(el)]
-        best, best_s = d, self._score_direction(d, p_fut, p_look)
-        if best_s < cfg.min_visible or self._k % cfg.replan_every == 0:
-            for alt in self._alternatives(d):
-                sc = self._score_direction(alt, p_fut, p_look)
-                if sc > best_s + 0.05:
-                    best, best_s = alt, sc
+        if cfg.alternatives == "soft":
+            best = self._soft_direction(d, p_fut, p_look)
+        else:
+            best, best_s = d, self._score_direction(d, p_fut, p_look)
+            if best_s < cfg.min_visible or self._k % cfg.replan_every == 0:
+                for alt in self._alternatives(d):
+                    sc = self._score_direction(alt, p_fut, p_look)
+                    if sc > best_s + 0.05:
+                        best, best_s = alt, sc
         # Turn the viewing direction towards the best one gradually (smooth demonstrations).
         ang = float(np.arccos(np.clip(best @ self._dir, -1, 1)))
         if ang > cfg.max_dir_step:
