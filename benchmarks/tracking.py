@@ -254,7 +254,9 @@ def main(argv: list[str] | None = None) -> None:
         k = sum(r["success"] for r in rs)
         row.append(f"{100 * k / len(rs):.1f}")
         rows.append(row)
+    # The expert's act() itself runs the env's IK and visibility model: only the other methods time the env.
     steps = [r["env_steps_per_s"] for r in results if r["method"] != "expert"]
+    speed = f"median {np.median(steps):.0f} steps/s" if steps else "not measured (expert only)"
     extra = ""
     if "diffusion" in methods:
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT
@@ -279,7 +281,7 @@ def main(argv: list[str] | None = None) -> None:
         + provenance("benchmarks.tracking")
         + f"\n- trials: {args.trials} per (method, scenario, object), seeds {args.seed}..{args.seed + args.trials - 1}, "
         "paired across methods\n"
-        f"- env speed (no pixels, excluding policy time): median {np.median(steps):.0f} steps/s\n"
+        f"- env speed (no pixels, excluding policy time): {speed}\n"
         + extra + "\n"
         "SR (%) per scenario and object; scenario averages with 95% Wilson intervals. "
         "The expert is the privileged scripted teleoperator that records the demonstrations "
