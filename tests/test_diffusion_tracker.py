@@ -272,7 +272,7 @@ def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
 @_NO_CKPT
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
     """A held-out linear motion the shipped checkpoint tracks for all 200 steps (it does so in
-    34 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""
+    76 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""
     from policies.tracking.demo import run_tracking_demo
 
     out = run_tracking_demo(scenario="linear", object="flange", seed=10_000, verbose=False)  # held-out motion
