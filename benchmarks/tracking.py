@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(f"unknown scenario {s!r}")
     ckpt_tag = ""
     if "diffusion" in methods:
-        from policies.tracking.diffusion import checkpoint_digest
+        from policies.tracking.diffusion import DiffusionTrackerConfig, checkpoint_digest
 
         try:
             ckpt_tag = "|" + checkpoint_digest(args.checkpoint)
@@ -207,8 +207,10 @@ def main(argv: list[str] | None = None) -> None:
             if args.inference_steps < 1:
                 ap.error("--inference-steps must be >= 1")
             ckpt_tag += f"|ddim{args.inference_steps}"
-        if not 1 <= args.executed_tail <= 10:
-            ap.error("--executed-tail must be in [1, K=10]")
+        try:  # the tracker's own bounds on k_h (1..K)
+            DiffusionTrackerConfig(execute=args.execute, executed_tail=args.executed_tail)
+        except ValueError as e:
+            ap.error(f"--executed-tail: {e}")
         if (args.execute, args.executed_tail) != ("tail", 5):
             ckpt_tag += f"|{args.execute}{args.executed_tail}"
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),

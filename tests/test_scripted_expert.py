@@ -15,6 +15,13 @@ from policies.tracking.expert import ExpertConfig
 OBSERVABLE = ExpertConfig(anticipation="history", alternatives="ring")
 
 
+def _twin(expert: ScriptedExpert) -> ScriptedExpert:
+    """A copy of ``expert`` that continues from its state (the expert keeps state between steps)."""
+    twin = copy.copy(expert)
+    twin._past = copy.copy(expert._past)
+    return twin
+
+
 def _frozen_plan(motion, k_now):
     """The manipulation plan with the part standing still from step ``k_now`` on."""
     frozen = copy.deepcopy(motion)
@@ -45,8 +52,7 @@ def test_observable_expert_does_not_read_the_plan_and_is_deterministic(cfg, plan
             u._motion = real
         if plan_matters:
             differed += int(np.linalg.norm(act_a[:3] - act_b[:3]) > 1e-4)
-            b = copy.copy(a)  # resynchronise (the experts keep state between steps)
-            b._past = copy.copy(a._past)
+            b = _twin(a)  # resynchronise
         else:
             np.testing.assert_allclose(act_b, act_a, atol=1e-9, err_msg=f"step {k}")
         obs, _, term, trunc, info = env.step(act_a)
@@ -92,8 +98,7 @@ def _label_jumps(alternatives: str) -> list[float]:
     body = u.ids.object_body
     jumps = []
     for k in range(120):
-        twin = copy.copy(expert)
-        twin._past = copy.copy(expert._past)
+        twin = _twin(expert)
         act = expert.act(obs)
         saved = u.data.xpos[body].copy()
         u.data.xpos[body] += np.array([0.0, 0.0, 0.001])

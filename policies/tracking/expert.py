@@ -186,10 +186,7 @@ class ScriptedExpert:
         m = (w[:, None] * np.asarray(dirs)).sum(axis=0)
         m = m / max(float(np.linalg.norm(m)), 1e-9)
         ang = float(np.arccos(np.clip(m @ d, -1, 1)))
-        axis = np.cross(d, m)
-        if ang < 1e-9 or np.linalg.norm(axis) < 1e-12:
-            return d
-        return axis_angle_to_matrix(axis, cfg.soft_gain * ang) @ d
+        return axis_angle_to_matrix(np.cross(d, m), cfg.soft_gain * ang) @ d  # identity if m is along d
 
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
         if self._dir is None:
