@@ -109,6 +109,16 @@ def rotation_log(R: ArrayLike) -> FloatArray:
     return w * ang
 
 
+def interpolate_pose(T0: ArrayLike, T1: ArrayLike, u: float) -> FloatArray:
+    """The pose a fraction ``u`` of the way from ``T0`` to ``T1`` (4x4): positions linearly,
+    rotations along the geodesic (slerp); ``u = 0`` gives ``T0``, ``u = 1`` gives ``T1``."""
+    T0, T1 = np.asarray(T0, dtype=float), np.asarray(T1, dtype=float)
+    w = rotation_log(T0[:3, :3].T @ T1[:3, :3])
+    ang = float(np.linalg.norm(w))
+    R = T0[:3, :3] @ axis_angle_to_matrix(w, u * ang) if ang > 1e-12 else T0[:3, :3]
+    return make_pose(R, (1 - u) * T0[:3, 3] + u * T1[:3, 3])
+
+
 def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> FloatArray:
     """OpenCV camera pose (z towards ``target``, y as close to ``-up`` as possible) at ``eye``.
 

@@ -38,20 +38,22 @@ def _load(repo_id: str, root: pathlib.Path) -> dict[str, np.ndarray]:
     """The recorded ``state``, ``env`` (environment state), ``action`` and ``episode`` columns."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    hf = LeRobotDataset(repo_id, root=root).hf_dataset.with_format("numpy")
-    return {"state": np.asarray(hf["observation.state"], dtype=np.float64),
+    ds = LeRobotDataset(repo_id, root=root)
+    hf = ds.hf_dataset.with_format("numpy")
+    return {"fps": float(ds.meta.fps), "state": np.asarray(hf["observation.state"], dtype=np.float64),
             "env": np.asarray(hf["observation.environment_state"], dtype=np.float64),
             "action": np.asarray(hf["action"], dtype=np.float64),
             "episode": np.asarray(hf["episode_index"])}
 
 
-def _window_rows(episode: np.ndarray, H: int, K: int, every: int, episodes=None):
+def _window_rows(episode: np.ndarray, H: int, K: int, every: int, episodes=None, stride: int = 1):
     """``(history rows (H,), t row, target rows (K,))`` of every ``every``-th window of each episode
-    (of the ``episodes`` given, default all) that has ``H`` frames before and ``K`` targets from ``t``."""
+    (of the ``episodes`` given, default all) that has ``H`` frames before (``stride`` rows apart: a
+    model's ``observation_stride``) and ``K`` targets from ``t``."""
     for e in np.unique(episode) if episodes is None else episodes:
         idx = np.where(episode == e)[0]
-        for j in range(H - 1, len(idx) - K + 1, every):
-            yield idx[j - H + 1:j + 1], idx[j], idx[j:j + K]
+        for j in range((H - 1) * stride, len(idx) - K + 1, every):
+            yield idx[j - (H - 1) * stride:j + 1:stride], idx[j], idx[j:j + K]
 
 
 def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5,
@@ -64,13 +66,20 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
 
     tracker = DiffusionTracker(checkpoint, seed=seed)
     H, K = tracker.config.history, tracker.config.prediction_horizon
+    from activepose_envs.envs.tracking import TrackingConfig
+
     d = _load(repo_id, root)
+    stride = tracker.observation_stride
+    if abs(d["fps"] - stride * TrackingConfig.control_hz) > 1e-6:
+        raise ValueError(f"{checkpoint} was trained on data at {stride} x the {TrackingConfig.control_hz:g} Hz control "
+                         f"rate (observation_stride={stride}); {root} is at {d['fps']:g} fps: evaluate it on data at "
+                         f"{stride * TrackingConfig.control_hz:g} fps (python -m policies.teleop.resample --factor {stride})")
     st, es, ac = d["state"], d["env"], d["action"]
     chosen = np.unique(d["episode"])[:episodes]
     rows = []
     t0 = time.perf_counter()
     with torch.no_grad():
-        for hist, t, targets in _window_rows(d["episode"], H, K, every, chosen):
+        for hist, t, targets in _window_rows(d["episode"], H, K, every * stride, chosen, stride):
             P = vec9_to_pose(tracker.predict_horizon(st[hist], es[hist]))
             T = vec9_to_pose(ac[targets])
             dp = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3

@@ -124,15 +124,26 @@ def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, sampl
 
 
 def plot_training_curve(log: pathlib.Path, png: pathlib.Path) -> int:
-    """Draw the loss vs epoch of a ``lerobot-train`` log (its ``epch:... loss:...`` lines) to ``png``; returns #points."""
+    """Draw the loss vs epoch of a ``lerobot-train`` log (its ``epch:... loss:...`` lines) to ``png``; returns #points.
+
+    A log of several runs one after the other (a checkpoint trained in stages, each started from the
+    last's weights) is drawn as one curve, each run's epochs counted on from where the last ended,
+    with a vertical line where a new run begins (its epoch count restarts)."""
     import re
 
     from PIL import Image, ImageDraw
 
     text = log.read_text(errors="replace").replace("\r", "\n")
     # lerobot prints "step:1K ... epch:5.00 loss:0.031": the epoch has the finer resolution.
-    pts = sorted({(float(m.group(1)), float(m.group(2)))
-                  for m in re.finditer(r"epch:([0-9.]+) loss:([0-9.]+)", text)})
+    raw = [(float(m.group(1)), float(m.group(2))) for m in re.finditer(r"epch:([0-9.]+) loss:([0-9.]+)", text)]
+    pts, starts, offset, last = [], [], 0.0, None
+    for e, loss in raw:
+        if last is not None and e < last:  # a new run
+            offset += last
+            starts.append(offset)
+        last = e
+        pts.append((offset + e, loss))
+    pts = sorted(set(pts))
     if len(pts) < 2:
         return len(pts)
     W, H, m = 640, 400, 60
@@ -149,9 +160,12 @@ def plot_training_curve(log: pathlib.Path, png: pathlib.Path) -> int:
         d.text((5, Y(yy) - 6), f"{10 ** yy:.3g}", fill="black")
     for xx in np.linspace(0, x1, 6):
         d.text((X(xx) - 12, H - m + 5), f"{xx:.1f}", fill="black")
+    for i, xb in enumerate(starts):
+        d.line([X(xb), m, X(xb), H - m], fill=(90, 90, 200))
+        d.text((X(xb) + 4, m + 4), f"run {i + 2}", fill=(90, 90, 200))
     d.line([(X(x), Y(y)) for x, y in zip(xs, ys)], fill=(200, 30, 30), width=2)
     d.text((m, 20), f"lerobot-train loss (epsilon MSE, log scale) vs epoch: {log.name}", fill="black")
-    d.text((W // 2 - 20, H - 25), "epoch", fill="black")
+    d.text((W // 2 - 60, H - 25), "epoch" + (" (runs one after the other)" if starts else ""), fill="black")
     png.parent.mkdir(parents=True, exist_ok=True)
     img.save(png)
     return len(pts)

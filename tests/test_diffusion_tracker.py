@@ -249,8 +249,9 @@ def test_inference_steps_sets_the_ddim_steps_of_a_call():
 @_NO_CKPT
 def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
     """``execute="prefix"`` (Diffusion Policy's default, the ablation of the paper's tail): the
-    targets of the next ``k_h`` steps are the first ``k_h`` predicted poses themselves, the model is
-    called again after them; ``"tail"`` ends the same call at the horizon's last pose instead."""
+    targets of the next ``k_h`` steps are the predicted poses for those steps themselves (every
+    ``observation_stride``-th: the shipped checkpoint's horizon is at twice the control rate), the
+    model is called again after them; ``"tail"`` ends the same call at the horizon's last pose instead."""
     env = _env()
     obs, info = env.reset(seed=0)
     pre = DiffusionTracker(config=DiffusionTrackerConfig(execute="prefix"), seed=2)
@@ -259,7 +260,8 @@ def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
     tail.reset(obs, info)
     acts = [pre.act(obs) for _ in range(5)]
     tail_acts = [tail.act(obs) for _ in range(5)]
-    np.testing.assert_allclose(np.stack(acts), pre.last_horizon[:5])
+    s = pre.observation_stride  # the shipped checkpoint predicts poses 1/s control period apart
+    np.testing.assert_allclose(np.stack(acts), pre.last_horizon[s - 1::s][:5])
     np.testing.assert_allclose(tail.last_horizon, pre.last_horizon)  # same seed, same sample
     np.testing.assert_allclose(tail_acts[-1], tail.last_horizon[-1], atol=1e-9)
     assert pre.n_calls == 1
@@ -272,7 +274,7 @@ def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
 @_NO_CKPT
 def test_shipped_checkpoint_keeps_the_part_in_view_on_the_linear_scenario():
     """A held-out linear motion the shipped checkpoint tracks for all 200 steps (it does so in
-    76 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""
+    90 % of the linear trials, benchmarks/results/tracking.md; the sampling noise is seeded)."""
     from policies.tracking.demo import run_tracking_demo
 
     out = run_tracking_demo(scenario="linear", object="flange", seed=10_000, verbose=False)  # held-out motion

@@ -28,19 +28,34 @@ def test_fit_compares_the_predicted_horizon_with_the_recorded_targets(tmp_path):
     rec.record_episode(env, ScriptedExpert(env, seed=1), seed=1, task=TASKS["linear"], keep_failed=True)
     rec.finalize()
     env.close()
-    res = tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", tmp_path / "d", every=5)
-    assert res["windows"] == len(range(4, 20 - 10 + 1, 5)) and res["episodes"] == 1  # t = 4, 9
+    # The shipped checkpoint predicts at twice the control rate (observation_stride 2): it is
+    # compared with the demonstrations at that rate, and a 10 Hz dataset is refused.
+    import json
+
+    from policies.teleop.resample import resample_dataset
+
+    stride = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text()).get("observation_stride", 1)
+    root = tmp_path / "d"
+    if stride > 1:
+        with pytest.raises(ValueError, match=f"at {stride} x the 10 Hz control rate"):
+            tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", root, every=5)
+        root = tmp_path / "d_fast"
+        resample_dataset(tmp_path / "d", root, stride, "local/d")
+    res = tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", root, every=5)
+    n = 19 * stride + 1  # frames
+    starts = list(range(4 * stride, n - 10 + 1, 5 * stride))  # t = 4, 9 (10 Hz) or 8, 18, 28 (20 Hz)
+    assert res["windows"] == len(starts) and res["episodes"] == 1
     # The scale it is compared with: the expert's motion from the flange at t to its target a[t+K-1].
-    ds = LeRobotDataset("local/d", root=tmp_path / "d")
-    st = np.stack([ds[i]["observation.state"].numpy() for i in range(20)]).astype(float)
-    ac = np.stack([ds[i]["action"].numpy() for i in range(20)]).astype(float)
-    moves = [np.linalg.norm(vec9_to_pose(ac[t + 9])[:3, 3] - vec9_to_pose(st[t])[:3, 3]) * 1e3 for t in (4, 9)]
+    ds = LeRobotDataset("local/d", root=root)
+    st = np.stack([ds[i]["observation.state"].numpy() for i in range(n)]).astype(float)
+    ac = np.stack([ds[i]["action"].numpy() for i in range(n)]).astype(float)
+    moves = [np.linalg.norm(vec9_to_pose(ac[t + 9])[:3, 3] - vec9_to_pose(st[t])[:3, 3]) * 1e3 for t in starts]
     assert res["expert_motion_mm"] == pytest.approx(np.median(moves), rel=1e-4)
     for k in ("pos_first_mm", "pos_last_mm", "rot_first_deg", "rot_last_deg"):
         assert np.isfinite(res[k]) and res[k] >= 0
     assert res["pos_last_p90_mm"] >= res["pos_last_mm"]
     with pytest.raises(ValueError, match="is longer than"):
-        tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", tmp_path / "d", episodes=0)
+        tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", root, episodes=0)
     with pytest.raises(SystemExit):  # not a dataset: an argparse error naming it
         tracker_fit.main(["--dataset-root", str(tmp_path), "--repo-id", "local/x"])
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9, rotation_log, vec9_to_pose
+from activepose_envs.geometry import interpolate_pose, pose_to_vec9, rotation_log, vec9_to_pose
 
 #: The checkpoint shipped with the project (made by scripts/train_tracker.sh).
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion_tracker" / "pretrained_model"
@@ -69,9 +69,16 @@ class DiffusionTrackerConfig:
     consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per
     call (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default);
     latency grows linearly with it. ``execute``: ``"tail"`` (the paper's Alg. 2: the path through
-    the last ``k_h`` poses, so the camera reaches ``bTe^{t+K}`` after ``k_h`` steps, ``K - k_h``
-    steps ahead of the demonstrations' timing) or ``"prefix"`` (Diffusion Policy's and LeRobot's
-    default: the first ``k_h`` poses, each at the step it was predicted for).
+    the last ``k_h`` poses, so the camera reaches the horizon's last pose after ``k_h`` steps) or
+    ``"prefix"`` (Diffusion Policy's and LeRobot's default: the first ``k_h`` poses, each at the
+    step it was predicted for).
+
+    Timing: a checkpoint trained at the control rate (``observation_stride = 1``) predicts poses one
+    control period apart, so the tail reaches ``bTe^{t+K}`` after ``k_h`` steps, ``K - k_h`` steps
+    ahead of the demonstrations' timing. One trained on a dataset resampled to ``s`` times the
+    control rate (``observation_stride = s``, :mod:`policies.teleop.resample`) predicts them ``1/s``
+    period apart: with ``s = K / k_h`` the tail spans exactly the next ``k_h`` periods, and the
+    prefix takes every ``s``-th pose (those at the control instants).
     """
 
     history: int = 5  # H
@@ -101,14 +108,6 @@ class DiffusionTrackerConfig:
                              f"got {self.execute!r}")
         if self.inference_steps is not None and self.inference_steps < 1:
             raise ValueError(f"inference_steps must be >= 1 (or None for the checkpoint's), got {self.inference_steps}")
-
-
-def _interp_pose(T0: NDArray, T1: NDArray, u: float) -> NDArray:
-    """Pose a fraction ``u`` of the way from ``T0`` to ``T1`` (lerp + geodesic slerp)."""
-    w = rotation_log(T0[:3, :3].T @ T1[:3, :3])
-    ang = float(np.linalg.norm(w))
-    R = T0[:3, :3] @ axis_angle_to_matrix(w, u * ang) if ang > 1e-12 else T0[:3, :3]
-    return make_pose(R, (1 - u) * T0[:3, 3] + u * T1[:3, 3])
 
 
 def tail_segment(horizon: NDArray, executed_tail: int) -> NDArray:
@@ -144,7 +143,7 @@ def receding_horizon_targets(T_current: NDArray, horizon: NDArray, executed_tail
         s = total * j / executed_tail
         i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
         u = 1.0 if seg[i] < 1e-12 else float(np.clip((s - cum[i]) / seg[i], 0.0, 1.0))
-        out.append(pose_to_vec9(_interp_pose(way[i], way[i + 1], u)))
+        out.append(pose_to_vec9(interpolate_pose(way[i], way[i + 1], u)))
     return np.stack(out)
 
 
@@ -200,6 +199,12 @@ class DiffusionTracker:
         if pc.horizon < H - 1 + K:
             raise ValueError(f"the checkpoint's horizon {pc.horizon} covers {pc.horizon - H + 1} future poses, "
                              f"fewer than K={K}")
+        #: dataset frames per control period of the checkpoint's data (1: trained at the control rate)
+        self.observation_stride = int(getattr(pc, "observation_stride", 1))
+        if config.execute == "prefix" and self.observation_stride * config.executed_tail > K:
+            raise ValueError(f"execute='prefix' takes every {self.observation_stride}-th of the K={K} predicted poses "
+                             f"(observation_stride={self.observation_stride}): k_h={config.executed_tail} control "
+                             f"steps need K >= {self.observation_stride * config.executed_tail}")
         missing = {STATE_KEY, ENV_KEY} - set(pc.input_features)
         if missing or pc.image_features:
             raise ValueError(f"expected a state-only policy on {STATE_KEY} + {ENV_KEY}; inputs are "
@@ -285,7 +290,8 @@ class DiffusionTracker:
             envs = np.stack([f[1] for f in self._hist])
             self.last_horizon = self.predict_horizon(states, envs)
             if self.config.execute == "prefix":
-                targets = self.last_horizon[:self.config.executed_tail]
+                s = self.observation_stride  # the poses at the next k_h control instants
+                targets = self.last_horizon[s - 1::s][:self.config.executed_tail]
             else:
                 targets = receding_horizon_targets(vec9_to_pose(frame[0]), self.last_horizon,
                                                    self.config.executed_tail, self.config.rotation_weight)

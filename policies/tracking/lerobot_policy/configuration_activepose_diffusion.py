@@ -44,6 +44,13 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             inside the sampler's [-1, 1] clip range.
         executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
             (must equal ``n_action_steps``, the length of LeRobot's action queue).
+        observation_stride: dataset frames between two observed frames. 1: the dataset is at the
+            control rate and the ``K`` predicted poses are one control period apart. ``s > 1``: the
+            dataset was resampled to ``s`` times the control rate (``policies.teleop.resample
+            --factor s``); the ``H`` observed frames stay one control period apart (``s`` frames,
+            as the policy sees them at run time) while the horizon's poses are ``1 / s`` period
+            apart, so with ``s = K / k_h`` (2 for the paper's K = 10, k_h = 5) the last ``k_h``
+            poses span the next ``k_h`` control periods and Alg. 2's tail executes them on time.
         use_ema: keep an exponential moving average of the weights while training (as the
             original Diffusion Policy does; LeRobot's diffusion policy keeps none) and save *it*
             as the checkpoint's weights. Only training is affected: a checkpoint loads and acts
@@ -84,6 +91,7 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
     workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
     executed_tail: int = 5
     relative_frame: str = "translation"
+    observation_stride: int = 1
     use_ema: bool = True
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
@@ -110,6 +118,9 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         if not 0.0 < self.ema_power <= 1.0 or not 0.0 <= self.ema_max_decay < 1.0:
             raise ValueError(f"EMA warm-up needs 0 < ema_power <= 1 and 0 <= ema_max_decay < 1, got "
                              f"ema_power={self.ema_power}, ema_max_decay={self.ema_max_decay}")
+        if not isinstance(self.observation_stride, int) or self.observation_stride < 1:
+            raise ValueError(f"observation_stride must be an integer >= 1 (dataset frames per control period), "
+                             f"got {self.observation_stride!r}")
         if len(self.workspace_center) != 3:
             raise ValueError(f"workspace_center must be (x, y, z) in metres, got {self.workspace_center}")
         K = self.prediction_horizon
@@ -120,6 +131,12 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         if self.n_action_steps != self.executed_tail:
             raise ValueError(f"n_action_steps ({self.n_action_steps}) must equal executed_tail k_h "
                              f"({self.executed_tail}): select_action queues the k_h executed targets")
+
+    @property
+    def observation_delta_indices(self) -> list:
+        """The ``H`` observed frames, ``observation_stride`` dataset frames apart, ending at the current one."""
+        s = self.observation_stride
+        return list(range((1 - self.n_obs_steps) * s, 1, s))
 
     @property
     def action_position_scale(self) -> float:
