@@ -64,10 +64,10 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
     from activepose_envs.geometry import rotation_log, vec9_to_pose
     from policies.tracking.diffusion import DiffusionTracker, checkpoint_digest
 
-    tracker = DiffusionTracker(checkpoint, seed=seed)
-    H, K = tracker.config.history, tracker.config.prediction_horizon
     from activepose_envs.envs.tracking import TrackingConfig
 
+    tracker = DiffusionTracker(checkpoint, seed=seed)
+    H, K = tracker.config.history, tracker.config.prediction_horizon
     d = _load(repo_id, root)
     stride = tracker.observation_stride
     if abs(d["fps"] - stride * TrackingConfig.control_hz) > 1e-6:

@@ -22,6 +22,11 @@
 # model (relative ones cannot use the dataset's absolute min/max), R6D is in [-1, 1] already.
 # The checkpoint's weights are an exponential moving average of the trained ones (--policy.use_ema,
 # on by default; Diffusion Policy's warm-up, power 0.75, max decay 0.9999).
+# Timing of Alg. 2's tail: resample the demonstrations to K / k_h = 2 times the control rate
+# (python -m policies.teleop.resample --src ROOT --dst ROOT_20HZ --factor 2) and add
+# --policy.observation_stride=2: the H observed frames stay one control period apart while the K
+# predicted poses are half a period apart, so the executed last k_h are the next k_h periods' poses
+# (the shipped checkpoint; checkpoints/diffusion_tracker/README.md).
 # Optimiser: AdamW, batch 40, lr 3e-4 (paper); the paper trains 2,000 epochs, far beyond these
 # 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
 #

@@ -24,7 +24,10 @@ tracker see exactly the same thing:
   the parts it was not shown).
 * **Execution as in Alg. 2**: ``select_action`` (and so ``lerobot-eval``) executes the *last*
   ``executed_tail`` (``k_h``) poses of the ``K`` predicted ones, time-parameterised from the
-  current pose, instead of LeRobot's first ``n_action_steps``.
+  current pose, instead of LeRobot's first ``n_action_steps``. With ``observation_stride = 2`` on
+  demonstrations resampled to twice the control rate (:mod:`policies.teleop.resample`) the
+  horizon's poses are half a control period apart, so those last ``k_h`` are the poses of the next
+  ``k_h`` periods: the demonstrations' own timing.
 
 And one addition to training: an exponential moving average of the weights (``use_ema``, on by
 default, diffusers' ``EMAModel`` with Diffusion Policy's warm-up), updated by ``lerobot-train``'s
