@@ -72,18 +72,11 @@ def resample_episode(state: NDArray, env: NDArray, action: NDArray, factor: int)
     if factor < 1:
         raise ValueError(f"factor must be an integer >= 1, got {factor}")
     new_state = _pose_path(state, factor)
-    # Environment state: interpolate valid pairs, hold frame t's pose (invalid) otherwise.
-    rows = [env[0]]
-    T_env = vec9_to_pose(env[:, :9])
-    for t in range(N - 1):
-        both = env[t, 9] > 0.5 and env[t + 1, 9] > 0.5
-        for j in range(1, factor):
-            if both:
-                rows.append(np.r_[pose_to_vec9(interpolate_pose(T_env[t], T_env[t + 1], j / factor)), 1.0])
-            else:
-                rows.append(np.r_[env[t, :9], 0.0])
-        rows.append(env[t + 1])
-    new_env = np.stack(rows)
+    # Environment state: interpolated between two valid frames; frame t's held pose, invalid, otherwise.
+    new_env = np.hstack([_pose_path(env[:, :9], factor), np.repeat(env[:, 9], factor)[:len(new_state), None]])
+    new_env[::factor] = env  # the recorded frames as recorded
+    for t in np.flatnonzero((env[:-1, 9] <= 0.5) | (env[1:, 9] <= 0.5)):
+        new_env[factor * t + 1:factor * (t + 1)] = np.r_[env[t, :9], 0.0]
     # Actions: the target path g(0) = flange at frame 0, g(t + 1) = action_t, sampled one new
     # period after each new frame: frame f (time f / factor) -> g(f / factor + 1 / factor).
     goal = _pose_path(np.vstack([state[:1], action]), factor)  # goal[f] = g(f / factor), f = 0..factor N
@@ -118,8 +111,9 @@ def resample_dataset(src: str | os.PathLike, dst: str | os.PathLike, factor: int
                                 features=features(None), root=dst,
                                 robot_type=ds.meta.robot_type or "dual_panda_activepose", use_videos=False)
     frames = 0
+    episodes = np.unique(cols["episode_index"])
     try:
-        for e in np.unique(cols["episode_index"]):
+        for e in episodes:
             idx = np.where(cols["episode_index"] == e)[0]
             ep = resample_episode(cols[STATE][idx], cols[ENV][idx], cols[ACTION][idx], int(factor))
             task = tasks[int(cols["task_index"][idx[0]])]
@@ -129,7 +123,7 @@ def resample_dataset(src: str | os.PathLike, dst: str | os.PathLike, factor: int
             frames += len(ep[STATE])
     finally:
         out.finalize()
-    return {"episodes": int(len(np.unique(cols["episode_index"]))), "frames": frames,
+    return {"episodes": int(len(episodes)), "frames": frames,
             "fps": int(ds.meta.fps) * int(factor)}
 
 
