@@ -71,13 +71,17 @@ RESULTS_VERSION = 4
 
 
 def _checkpoint_tag(checkpoint: str | None) -> str:
-    """Content hash of the diffusion checkpoint a method uses (part of its trials' keys)."""
-    from policies.tracking.diffusion import checkpoint_digest
+    """Content hash of the diffusion checkpoint a method uses, plus how it is executed when that is
+    not the paper's single sample (``DiffusionTrackerConfig.trial_tag``, e.g. ``+n2-ddim8``): part
+    of its trials' keys, so trials of another checkpoint or execution are never reused."""
+    from policies.tracking.diffusion import DiffusionTrackerConfig, checkpoint_digest
 
     try:
-        return checkpoint_digest(checkpoint)
+        digest = checkpoint_digest(checkpoint)
     except FileNotFoundError as e:
         raise SystemExit(str(e)) from None
+    execution = DiffusionTrackerConfig().trial_tag  # make_camera_policy's tracker runs the defaults
+    return digest + (f"+{execution}" if execution else "")
 
 
 def _runs_of_version(log: str, version: int) -> str:
@@ -211,6 +215,9 @@ def main(argv: list[str] | None = None) -> None:
         "peak contact force < 80 N; 95% Wilson intervals",
         "- failure-cause columns count the failed trials by their root cause (a wrong grasp pose takes precedence "
         "over what it then caused in the insertion)",
+        *([f"- diffusion-tracked rows: checkpoint `{_checkpoint_tag(args.checkpoint)}` (model.safetensors "
+           "content hash + the tracker's execution, `DiffusionTrackerConfig.trial_tag`)"]
+          if any(camera_of(m) == "diffusion" for m in methods) else []),
     ])
     write_table("assembly", header, rows, intro, args.out)
     md = args.out / "assembly.md"

@@ -2,14 +2,16 @@
 
     python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion] [--scenarios linear,circular,occlusion,random]
         [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR]
-        [--checkpoint checkpoints/diffusion_tracker/pretrained_model]
+        [--checkpoint checkpoints/diffusion_tracker/pretrained_model] [--tracker-samples 2] [--inference-steps 8]
+        [--combine mean|medoid] [--execute tail|prefix] [--executed-tail 5] [--replan-every K]
 
 Methods: ``pose_servo``, ``world_camera`` (the classical baselines), ``diffusion`` (ours: the
 shipped lerobot-train checkpoint executed in the paper's receding-horizon loop, last k_h = 5
-of K = 10 poses, :class:`policies.tracking.diffusion.DiffusionTracker`) and ``expert`` (the
-privileged scripted teleoperator that recorded the demonstrations). With ``diffusion`` the
-run also measures the policy's inference latency per call (DDIM sampling of one horizon;
-one torch thread) and draws the training curve of the checkpoint's ``train.log``.
+of K = 10 poses, :class:`policies.tracking.diffusion.DiffusionTracker`, by default two
+horizons of 8 DDIM steps averaged per call; ``--tracker-samples 1 --inference-steps 0`` is the
+paper's single 10-step sample) and ``expert`` (the privileged scripted teleoperator that recorded
+the demonstrations). With ``diffusion`` the run also measures the policy's inference latency per
+call (2 torch threads, after the trials) and draws the training curve of the checkpoint's ``train.log``.
 
 SR = share of episodes with all N = 200 steps free of pose-loss (the tracker invalid for
 more than 10 consecutive frames, or the part outside the camera's field of view). Trials
@@ -65,12 +67,13 @@ def make_policy(method: str, env, job: dict | None = None):
         steps = job.get("inference_steps")
         combine = job.get("combine", "mean")
         execute, k_h = job.get("execute", "tail"), int(job.get("executed_tail", 5))
-        key = (ckpt, n, steps, combine, execute, k_h)
+        replan = job.get("replan_every")
+        key = (ckpt, n, steps, combine, execute, k_h, replan)
         if key not in _TRACKERS:
             torch.set_num_threads(1)  # one thread per worker process
             _TRACKERS[key] = DiffusionTracker(ckpt, DiffusionTrackerConfig(n_samples=n, inference_steps=steps,
                                                                            combine=combine, execute=execute,
-                                                                           executed_tail=k_h))
+                                                                           executed_tail=k_h, replan_every=replan))
         tracker = _TRACKERS[key]
         tracker.seed(job.get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
@@ -103,8 +106,8 @@ def run_one(job: dict) -> dict:
     return out
 
 
-def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 1,
-                    inference_steps: int | None = None) -> dict:
+def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 2,
+                    inference_steps: int | None = 8) -> dict:
     """Inference latency (ms) of one diffusion-policy call (denoise ``samples`` horizons in one
     batch), ``threads`` torch threads."""
     import torch
@@ -172,6 +175,8 @@ def plot_training_curve(log: pathlib.Path, png: pathlib.Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from policies.tracking.diffusion import DiffusionTrackerConfig  # (no torch import until a tracker loads)
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--methods", default="pose_servo,world_camera,diffusion")
     ap.add_argument("--scenarios", default="linear,circular,occlusion,random")
@@ -182,15 +187,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
-    ap.add_argument("--tracker-samples", type=int, default=1,
-                    help="diffusion horizons averaged per call (DiffusionTrackerConfig.n_samples; 1 = the paper's)")
+    ap.add_argument("--tracker-samples", type=int, default=DiffusionTrackerConfig.n_samples,
+                    help="diffusion horizons averaged per call (DiffusionTrackerConfig.n_samples, default "
+                         f"{DiffusionTrackerConfig.n_samples}; 1 = the paper's single sample)")
     ap.add_argument("--combine", choices=["mean", "medoid"], default="mean",
                     help="how --tracker-samples horizons become one (DiffusionTrackerConfig.combine)")
-    ap.add_argument("--inference-steps", type=int, default=None,
-                    help="DDIM steps per diffusion call (default: the checkpoint's, 10)")
+    ap.add_argument("--inference-steps", type=int, default=DiffusionTrackerConfig.inference_steps,
+                    help=f"DDIM steps per diffusion call (default {DiffusionTrackerConfig.inference_steps}; "
+                         "0 = the checkpoint's num_inference_steps, 10, the paper's)")
     ap.add_argument("--execute", choices=["tail", "prefix"], default="tail",
                     help="diffusion: execute the last k_h predicted poses (the paper's) or the first k_h")
     ap.add_argument("--executed-tail", type=int, default=5, help="diffusion: k_h, poses executed per call")
+    ap.add_argument("--replan-every", type=int, default=None,
+                    help="diffusion: control steps executed per call (default k_h, the paper's)")
     ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
                     help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
     ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
@@ -207,7 +216,7 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(f"unknown scenario {s!r}")
     ckpt_tag = ""
     if "diffusion" in methods:
-        from policies.tracking.diffusion import DiffusionTrackerConfig, checkpoint_digest
+        from policies.tracking.diffusion import checkpoint_digest
 
         try:
             ckpt_tag = "|" + checkpoint_digest(args.checkpoint)
@@ -217,16 +226,21 @@ def main(argv: list[str] | None = None) -> None:
             ap.error("--tracker-samples must be >= 1")
         if args.tracker_samples != 1:  # a different tracker: its own trials
             ckpt_tag += f"|n{args.tracker_samples}" + ("|medoid" if args.combine == "medoid" else "")
+        if args.inference_steps is not None and args.inference_steps < 0:
+            ap.error("--inference-steps must be >= 1 (or 0 for the checkpoint's)")
+        if args.inference_steps == 0:
+            args.inference_steps = None
         if args.inference_steps is not None:
-            if args.inference_steps < 1:
-                ap.error("--inference-steps must be >= 1")
             ckpt_tag += f"|ddim{args.inference_steps}"
         try:  # the tracker's own bounds on k_h (1..K)
-            DiffusionTrackerConfig(execute=args.execute, executed_tail=args.executed_tail)
+            DiffusionTrackerConfig(execute=args.execute, executed_tail=args.executed_tail,
+                                   replan_every=args.replan_every)
         except ValueError as e:
-            ap.error(f"--executed-tail: {e}")
+            ap.error(f"--executed-tail / --replan-every: {e}")
         if (args.execute, args.executed_tail) != ("tail", 5):
             ckpt_tag += f"|{args.execute}{args.executed_tail}"
+        if args.replan_every is not None and args.replan_every != args.executed_tail:
+            ckpt_tag += f"|replan{args.replan_every}"
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
@@ -240,6 +254,8 @@ def main(argv: list[str] | None = None) -> None:
          **({"combine": args.combine} if m == "diffusion" and args.combine != "mean" else {}),
          **({"execute": args.execute, "executed_tail": args.executed_tail}
             if m == "diffusion" and (args.execute, args.executed_tail) != ("tail", 5) else {}),
+         **({"replan_every": args.replan_every}
+            if m == "diffusion" and args.replan_every not in (None, args.executed_tail) else {}),
          **(expert_opts if m == "expert" else {})}
         for m in methods for s in scenarios for o in objects for i in range(args.trials)
     ]
@@ -286,7 +302,7 @@ def main(argv: list[str] | None = None) -> None:
                   f"inference latency per call (DDIM, {args.inference_steps or 10} steps, {n_h}): median {lat['median_ms']:.1f} ms, "
                   f"p90 {lat['p90_ms']:.1f} ms over {lat['calls']} calls with {lat['threads']} torch threads "
                   f"(dedicated run after the trials); inside the trials (1 thread per worker, {args.workers} workers) "
-                  f"median {np.median(per_call):.1f} ms per call, one call per k_h = 5 steps\n")
+                  f"median {np.median(per_call):.1f} ms per call, one call per {args.replan_every or args.executed_tail} steps\n")
         log = ckpt.parent / "train.log"
         if log.is_file():
             png = args.out / "tracking_training_curve.png"

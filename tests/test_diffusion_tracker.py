@@ -178,7 +178,7 @@ def test_n_samples_averages_horizons_denoised_in_one_batch():
     e = np.c_[np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)), np.ones(5)].astype(np.float32)
     avg = DiffusionTracker(config=DiffusionTrackerConfig(n_samples=4), seed=3)
     got = avg.predict_horizon(s, e)
-    one = DiffusionTracker(seed=3)  # the same weights
+    one = DiffusionTracker(config=DiffusionTrackerConfig(n_samples=1), seed=3)  # the same weights, one sample
     batch = one.preprocessor({STATE_KEY: torch.from_numpy(s)[None].expand(4, -1, -1),
                               ENV_KEY: torch.from_numpy(e)[None].expand(4, -1, -1)})
     obs = {STATE_KEY: batch[STATE_KEY], ENV_KEY: batch[ENV_KEY]}
@@ -230,13 +230,17 @@ def test_medoid_combination_executes_one_consistent_sample_never_an_outlier():
 @_NO_CKPT
 def test_inference_steps_sets_the_ddim_steps_of_a_call():
     """``inference_steps`` overrides the checkpoint's DDIM step count (the scheduler runs that many
-    steps per call); more than the training timesteps, or fewer than 1, is refused."""
+    steps per call; the default 8, ``None`` the checkpoint's 10); more than the training timesteps,
+    or fewer than 1, is refused."""
     rng = np.random.default_rng(8)
     s = np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)).astype(np.float32)
     e = np.c_[np.tile(pose_to_vec9(_random_pose(rng)), (5, 1)), np.ones(5)].astype(np.float32)
     default = DiffusionTracker(seed=1)
     default.predict_horizon(s, e)
-    assert len(default.policy.diffusion.noise_scheduler.timesteps) == default.policy.config.num_inference_steps == 10
+    assert len(default.policy.diffusion.noise_scheduler.timesteps) == DiffusionTrackerConfig().inference_steps == 8
+    own = DiffusionTracker(config=DiffusionTrackerConfig(inference_steps=None), seed=1)
+    own.predict_horizon(s, e)
+    assert len(own.policy.diffusion.noise_scheduler.timesteps) == own.policy.config.num_inference_steps == 10
     fine = DiffusionTracker(config=DiffusionTrackerConfig(inference_steps=25), seed=1)
     fine.predict_horizon(s, e)
     assert len(fine.policy.diffusion.noise_scheduler.timesteps) == 25
@@ -269,6 +273,45 @@ def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
     assert pre.n_calls == 2
     with pytest.raises(ValueError, match="execute must be"):
         DiffusionTrackerConfig(execute="middle")
+
+
+@_NO_CKPT
+def test_replan_every_calls_the_model_sooner_from_the_current_pose():
+    """``replan_every=1``: the model is called every control step and each action is the first
+    target of the segment from the flange's pose at that step through the new horizon's tail;
+    the default replans after all ``k_h`` (the paper's ``t <- t + k_h``)."""
+    env = _env()
+    obs, info = env.reset(seed=0)
+    fast = DiffusionTracker(config=DiffusionTrackerConfig(replan_every=1), seed=4)
+    fast.reset(obs, info)
+    for step in range(3):
+        a = fast.act(obs)
+        assert fast.n_calls == step + 1
+        first = receding_horizon_targets(vec9_to_pose(obs["agent_pos"]), fast.last_horizon, 5)[0]
+        np.testing.assert_allclose(a, first, atol=1e-12)
+        obs, *_ = env.step(a)
+    paper = DiffusionTracker(seed=4)
+    paper.reset(obs, info)
+    for _ in range(5):
+        paper.act(obs)
+    assert paper.n_calls == 1
+    for bad in (0, 6):
+        with pytest.raises(ValueError, match="replan_every"):
+            DiffusionTrackerConfig(replan_every=bad)
+
+
+def test_trial_tag_names_every_departure_from_the_papers_execution():
+    """Benchmark trial keys carry the execution: empty for the paper's single sample, and every
+    setting that changes the actions appears, so no two executions share trials."""
+    paper = DiffusionTrackerConfig(n_samples=1, inference_steps=None)
+    assert paper.trial_tag == ""
+    assert DiffusionTrackerConfig().trial_tag == "n2-ddim8"
+    variants = [DiffusionTrackerConfig(n_samples=2, combine="medoid"), DiffusionTrackerConfig(execute="prefix"),
+                DiffusionTrackerConfig(replan_every=1), DiffusionTrackerConfig(inference_steps=10),
+                DiffusionTrackerConfig(executed_tail=4)]
+    tags = [v.trial_tag for v in variants]
+    assert len(set(tags + ["n2-ddim8"])) == len(tags) + 1 and all("|" not in t for t in tags)
+    assert DiffusionTrackerConfig(replan_every=5).trial_tag == "n2-ddim8"  # = k_h: the paper's replanning
 
 
 @_NO_CKPT

@@ -63,7 +63,11 @@ class DiffusionTrackerConfig:
     time-parameterises the executed segment; ``device`` is where the model runs.
     ``n_samples``: horizons denoised per call (one batch), combined before the tail is taken --
     1 is the paper's single sample; more trade latency for less sampling jitter (the model's
-    spread grows from ~9 mm at the first to ~31 mm at the last predicted pose). ``combine``: how
+    spread grows from ~9 mm at the first to ~31 mm at the last predicted pose). The defaults,
+    two horizons averaged with 8 DDIM steps each, were chosen on the shipped checkpoint's 320
+    held-out Table II trials (``benchmarks/results/tracking.md``: 79 % vs the single 10-step
+    sample's 75 %, at about the same latency per call); ``n_samples=1, inference_steps=None``
+    is the paper's execution exactly. ``combine``: how
     they become one: ``"mean"`` (positions, and R6D re-orthonormalised) or ``"medoid"`` (the
     sampled horizon closest to all the others, summed position distance over its poses: one
     consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per
@@ -71,7 +75,10 @@ class DiffusionTrackerConfig:
     latency grows linearly with it. ``execute``: ``"tail"`` (the paper's Alg. 2: the path through
     the last ``k_h`` poses, so the camera reaches the horizon's last pose after ``k_h`` steps) or
     ``"prefix"`` (Diffusion Policy's and LeRobot's default: the first ``k_h`` poses, each at the
-    step it was predicted for).
+    step it was predicted for). ``replan_every``: control steps executed before the next call
+    (``None``: all ``k_h``, the paper's ``t <- t + k_h``); a smaller value re-denoises sooner from
+    a fresh history and drops the rest of the segment (receding horizon in the MPC sense: more
+    calls, a faster reaction to motion the history did not show).
 
     Timing: a checkpoint trained at the control rate (``observation_stride = 1``) predicts poses one
     control period apart, so the tail reaches ``bTe^{t+K}`` after ``k_h`` steps, ``K - k_h`` steps
@@ -86,10 +93,11 @@ class DiffusionTrackerConfig:
     executed_tail: int = 5  # k_h
     rotation_weight: float = 0.1
     device: str = "cpu"
-    n_samples: int = 1
+    n_samples: int = 2
     combine: str = "mean"
-    inference_steps: int | None = None
+    inference_steps: int | None = 8
     execute: str = "tail"
+    replan_every: int | None = None
 
     def __post_init__(self) -> None:
         if self.history < 1:
@@ -106,8 +114,27 @@ class DiffusionTrackerConfig:
         if self.execute not in ("tail", "prefix"):
             raise ValueError(f"execute must be 'tail' (the paper's last k_h poses) or 'prefix' (the first k_h), "
                              f"got {self.execute!r}")
+        if self.replan_every is not None and not 1 <= self.replan_every <= self.executed_tail:
+            raise ValueError(f"replan_every must be in [1, k_h={self.executed_tail}] (or None for k_h), "
+                             f"got {self.replan_every}")
         if self.inference_steps is not None and self.inference_steps < 1:
             raise ValueError(f"inference_steps must be >= 1 (or None for the checkpoint's), got {self.inference_steps}")
+
+    @property
+    def trial_tag(self) -> str:
+        """What a benchmark trial key adds to the checkpoint digest for this execution: ``""`` for
+        the paper's (one sample, the checkpoint's DDIM steps, tail of ``k_h = 5``, replanned after
+        all of it), else e.g. ``"n2-ddim8"``; ``|`` never occurs in it."""
+        parts = []
+        if self.n_samples != 1:
+            parts.append(f"n{self.n_samples}" + ("-medoid" if self.combine == "medoid" else ""))
+        if self.inference_steps is not None:
+            parts.append(f"ddim{self.inference_steps}")
+        if (self.execute, self.executed_tail) != ("tail", 5):
+            parts.append(f"{self.execute}{self.executed_tail}")
+        if self.replan_every not in (None, self.executed_tail):
+            parts.append(f"replan{self.replan_every}")
+        return "-".join(parts)
 
 
 def tail_segment(horizon: NDArray, executed_tail: int) -> NDArray:
@@ -280,7 +307,7 @@ class DiffusionTracker:
         return s, e
 
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
-        """The flange target for this control step; replans every ``k_h`` steps."""
+        """The flange target for this control step; replans every ``replan_every`` (default ``k_h``) steps."""
         if not self._hist:
             raise RuntimeError("DiffusionTracker.reset(obs, info) must be called first")
         frame = self._frame(obs)
@@ -295,7 +322,7 @@ class DiffusionTracker:
             else:
                 targets = receding_horizon_targets(vec9_to_pose(frame[0]), self.last_horizon,
                                                    self.config.executed_tail, self.config.rotation_weight)
-            self._queue.extend(targets)
+            self._queue.extend(targets[:self.config.replan_every or self.config.executed_tail])
         return self._queue.popleft()
 
 
