@@ -106,10 +106,9 @@ def run_one(job: dict) -> dict:
     return out
 
 
-def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, samples: int = 2,
-                    inference_steps: int | None = 8) -> dict:
-    """Inference latency (ms) of one diffusion-policy call (denoise ``samples`` horizons in one
-    batch), ``threads`` torch threads."""
+def measure_latency(checkpoint: str | None, config=None, n: int = 50, threads: int = 2) -> dict:
+    """Inference latency (ms) of one diffusion-policy call (``config``'s horizons denoised in one
+    batch; default: ``DiffusionTrackerConfig()``), ``threads`` torch threads."""
     import torch
 
     from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig
@@ -117,8 +116,7 @@ def measure_latency(checkpoint: str | None, n: int = 50, threads: int = 2, sampl
     from .common import time_calls
 
     torch.set_num_threads(threads)
-    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT,
-                               DiffusionTrackerConfig(n_samples=samples, inference_steps=inference_steps))
+    tracker = DiffusionTracker(checkpoint or DEFAULT_CHECKPOINT, config or DiffusionTrackerConfig())
     rng = np.random.default_rng(0)
     s = rng.normal(size=(5, 9)).astype(np.float32)
     e = rng.normal(size=(5, 10)).astype(np.float32)
@@ -224,23 +222,18 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(str(e))
         if args.tracker_samples < 1:
             ap.error("--tracker-samples must be >= 1")
-        if args.tracker_samples != 1:  # a different tracker: its own trials
-            ckpt_tag += f"|n{args.tracker_samples}" + ("|medoid" if args.combine == "medoid" else "")
         if args.inference_steps is not None and args.inference_steps < 0:
             ap.error("--inference-steps must be >= 1 (or 0 for the checkpoint's)")
         if args.inference_steps == 0:
             args.inference_steps = None
-        if args.inference_steps is not None:
-            ckpt_tag += f"|ddim{args.inference_steps}"
-        try:  # the tracker's own bounds on k_h (1..K)
-            DiffusionTrackerConfig(execute=args.execute, executed_tail=args.executed_tail,
-                                   replan_every=args.replan_every)
+        try:  # the tracker's own bounds on k_h (1..K) and replan_every
+            tracker_cfg = DiffusionTrackerConfig(n_samples=args.tracker_samples, combine=args.combine,
+                                                 inference_steps=args.inference_steps, execute=args.execute,
+                                                 executed_tail=args.executed_tail, replan_every=args.replan_every)
         except ValueError as e:
             ap.error(f"--executed-tail / --replan-every: {e}")
-        if (args.execute, args.executed_tail) != ("tail", 5):
-            ckpt_tag += f"|{args.execute}{args.executed_tail}"
-        if args.replan_every is not None and args.replan_every != args.executed_tail:
-            ckpt_tag += f"|replan{args.replan_every}"
+        # every departure from the paper's execution keys its own trials ("|n2|ddim8", ...)
+        ckpt_tag += "".join(f"|{part}" for part in tracker_cfg.trial_tag.split("-") if part)
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
@@ -295,7 +288,7 @@ def main(argv: list[str] | None = None) -> None:
 
         ckpt = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT)
         per_call = [r["policy_ms_per_call"] for r in results if r["method"] == "diffusion" and "policy_ms_per_call" in r]
-        lat = measure_latency(str(ckpt), samples=args.tracker_samples, inference_steps=args.inference_steps)
+        lat = measure_latency(str(ckpt), tracker_cfg)
         n_h = ("one horizon" if args.tracker_samples == 1 else
                f"{args.tracker_samples} horizons, {'the medoid' if args.combine == 'medoid' else 'averaged'}")
         extra += (f"- diffusion tracker: checkpoint `{ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt}`; "
