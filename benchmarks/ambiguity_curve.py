@@ -6,14 +6,14 @@
 Per part, ``max(--sizes)`` random ViewSampler views are rendered and labelled by the estimator
 exactly as :func:`policies.assessors.embedded.train_embedded` does (its own code path, with
 ``n_views = max(sizes)``: the first ``EmbeddedConfig().n_views`` of them are the default model's
-training views, the rng draws them in order), plus the 48 canonical views. The model is then fitted
+training views: view i has its own generator), plus the 48 canonical views. The model is then fitted
 (:func:`~policies.assessors.embedded.fit_from_crops`, the default config) on the first ``n`` random
 views + the canonical ones for every ``n`` in ``--sizes`` (nested subsets) and scored on the same
 held-out views as :mod:`benchmarks.ambiguity` (seed ``1000 + S + i``, ``i`` the part's index in its
 default object list): AUROC against the entropy label and against "the estimator's top-1 is wrong"
 (> 5 mm or > 5 deg), with 95 % percentile-bootstrap intervals (2,000 resamples over views).
 ``label s/view`` is ``train_embedded``'s wall time in this run divided by ``max(sizes)`` (rendering
-+ labelling per random view; what more views cost in the <= 2 minute training budget). Writes ``ambiguity_curve.md/.csv``.
++ labelling per random view, in the default labelling processes; what more views cost in the <= 2 minute training budget). Writes ``ambiguity_curve.md/.csv``.
 """
 
 from __future__ import annotations
@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{base.seed}, nested; n = {base.n_views} is the default model) + the canonical views, labelled and "
         "fitted as `train_embedded` does. Targets: AUROC >= 0.9 (entropy label), >= 0.85 (estimator wrong). "
         "95% CI: percentile bootstrap over the held-out views (2,000 resamples). label s/view: train_embedded's "
-        "wall time for the largest size / that size (rendering + estimator labelling, one process).",
+        "wall time for the largest size / that size (rendering + estimator labelling in EmbeddedConfig().label_workers "
+        "processes, the machine's cores by default).",
     ])
     write_table("ambiguity_curve", header, rows, intro, args.out)
     print(f"wrote {args.out / 'ambiguity_curve.md'}")

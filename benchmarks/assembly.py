@@ -66,8 +66,17 @@ def _setup(method_name: str, job: dict):
 #: azimuths and, when the camera-first view sees < 30 % of the socket, after the carry (v2
 #: trials stay in the jsonl, not tabulated; v2 table in results/archive/assembly_v2.md).
 #: 4: for that carry the camera also waits at its home posture when the carry would hit it
-#: where it was (v3: commit 759e7fe's table, same session).
-RESULTS_VERSION = 4
+#: where it was (v3: commit 759e7fe's table, same session). 5: the embedded assessor is trained
+#: on 840 views (was 360), so every method whose estimation asks it (Random-NBV, ActivePose) is
+#: rerun; the others did not change and keep their version 4 trials (:data:`METHOD_VERSIONS`).
+RESULTS_VERSION = 5
+#: Methods whose trials an earlier version still stands for (nothing they run changed since).
+METHOD_VERSIONS = {"fixed_view+world_camera": 4, "fixed_view+pose_servo": 4, "oracle+pose_servo": 4}
+
+
+def version_of(method: str) -> int:
+    """The results version of ``method``'s trials (:data:`RESULTS_VERSION` unless carried over)."""
+    return METHOD_VERSIONS.get(method, RESULTS_VERSION)
 
 
 def _checkpoint_tag(checkpoint: str | None) -> str:
@@ -106,7 +115,7 @@ def run_one(job: dict) -> dict:
         camera_policy.tracker.seed(job["seed"])  # paired, reproducible diffusion sampling
     t0 = time.perf_counter()
     rec = run_episode(env, agent, camera_policy, seed=job["seed"])
-    rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera, version=RESULTS_VERSION,
+    rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera, version=version_of(job["method"]),
                agent=type(agent).__name__, wall_s=time.perf_counter() - t0, checkpoint_tag=job.get("checkpoint_tag", ""))
     ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
     if ckpt is not None:  # which diffusion checkpoint (path + content hash)
@@ -170,7 +179,7 @@ def main(argv: list[str] | None = None) -> None:
         return (args.activepose_camera or METHODS[m].camera) if m == "activepose" else METHODS[m].camera
 
     tag = {m: (_checkpoint_tag(args.checkpoint) if camera_of(m) == "diffusion" else "") for m in methods}
-    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{RESULTS_VERSION}",
+    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{version_of(m)}",
              "method": m, "seed": s, "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera,
              "checkpoint_tag": tag[m]}
             for m in methods for s in range(args.seed, args.seed + args.trials)]
@@ -178,12 +187,12 @@ def main(argv: list[str] | None = None) -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     jsonl = args.out / "assembly_trials.jsonl"
-    n_new = sum(j["key"] not in load_done(jsonl) for j in jobs)
+    finished = load_done(jsonl)
+    n_new = Counter(version_of(j["method"]) for j in jobs if j["key"] not in finished)
     runs_log = args.out / "assembly_runs.md"
-    if n_new:  # the provenance of every run that added trials (earlier ones are read back)
+    for v, n in sorted(n_new.items()):  # the provenance of every run that added trials (earlier ones are read back)
         with open(runs_log, "a") as f:
-            f.write(f"\n{n_new} trial(s) (results version {RESULTS_VERSION}) added by:\n"
-                    + provenance("benchmarks.assembly") + "\n")
+            f.write(f"\n{n} trial(s) (results version {v}) added by:\n" + provenance("benchmarks.assembly") + "\n")
     run_trials(jobs, run_one, jsonl, args.workers, "assembly")
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
@@ -193,13 +202,14 @@ def main(argv: list[str] | None = None) -> None:
         return r["checkpoint_tag"] if "checkpoint_tag" in r else r["key"].split("|")[3]
 
     def current(r: dict) -> bool:  # this version, these methods and seeds; diffusion trials of this checkpoint
-        return (r.get("version", 1) == RESULTS_VERSION and r["method"] in methods
+        return (r.get("version", 1) == version_of(r["method"]) and r["method"] in methods
                 and args.seed <= r["seed"] < args.seed + args.trials
                 and (r.get("camera") != "diffusion" or trial_tag(r) == _checkpoint_tag(args.checkpoint)))
 
     results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)
-    runs = _runs_of_version(runs_log.read_text(), RESULTS_VERSION) if runs_log.is_file() else ""
+    runs = "\n\n".join(filter(None, (_runs_of_version(runs_log.read_text(), v)
+                                      for v in sorted({version_of(m) for m in methods})))) if runs_log.is_file() else ""
     runs = runs or provenance("benchmarks.assembly")
     intro = "\n".join([
         "# Peg-in-hole assembly (paper Table V, simulation)",

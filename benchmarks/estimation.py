@@ -179,8 +179,22 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 #: Bumped when a change outside this file makes earlier trials incomparable; only trials of
 #: the current version are resumed and tabulated. 2: the embedded assessor is trained on
 #: renders lit like the workcell (v1 trials: the ObjectScene lighting bug, archived in
-#: results/archive/).
-RESULTS_VERSION = 2
+#: results/archive/). 3: the embedded assessor is trained on 840 views (was 360): every method
+#: but Fixed-View asks it (the stop rule p_amb < tau), so they are rerun; Fixed-View's version 2
+#: trials still stand (:data:`CARRIED`).
+RESULTS_VERSION = 3
+#: Earlier versions whose trials of these methods still stand (nothing they run changed since).
+CARRIED: dict[int, tuple[str, ...]] = {2: ("fixed_view",)}
+
+
+def current_record(r: dict) -> dict | None:
+    """``r`` as a trial of the current results version: as it is, only its carried methods
+    (:data:`CARRIED`), or ``None``."""
+    v = r.get("version", 1)
+    if v == RESULTS_VERSION:
+        return r
+    keep = {m: res for m, res in r["methods"].items() if m in CARRIED.get(v, ())}
+    return {**r, "methods": keep} if keep else None
 
 
 def run_trial(job: dict) -> dict:
@@ -434,7 +448,7 @@ def main(argv: list[str] | None = None) -> None:
     out_jsonl = args.out / "estimation_trials.jsonl"
     from .common import load_done
 
-    done = {k: r for k, r in load_done(out_jsonl).items() if r.get("version", 1) == RESULTS_VERSION}
+    done = {k: c for k, r in load_done(out_jsonl).items() if (c := current_record(r)) is not None}
     have = defaultdict(set)
     for r in done.values():
         for m in r["methods"]:
@@ -452,8 +466,8 @@ def main(argv: list[str] | None = None) -> None:
         runs.append(prov)
         runs_path.write_text(json.dumps(runs, indent=1))
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
-    records = [r for r in load_done(out_jsonl).values() if r["assessor"] == args.assessor
-               and r.get("version", 1) == RESULTS_VERSION
+    records = [r for r in (current_record(x) for x in load_done(out_jsonl).values()) if r is not None
+               and r["assessor"] == args.assessor
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
     timing_path = args.out / "estimation_timing.json"
     if args.timing:

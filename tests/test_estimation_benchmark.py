@@ -48,3 +48,20 @@ def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
         assert r in recs
     md = (out / "estimation.md").read_text()
     assert "Fixed-View" in md and "random/peg 4" in md
+
+
+def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries():
+    from benchmarks.assembly import RESULTS_VERSION as ASM_V, version_of
+    from benchmarks.estimation import CARRIED, RESULTS_VERSION, current_record
+
+    old = {"version": 2, "methods": {"fixed_view": {"success": True}, "activepose": {"success": False}}}
+    assert 2 in CARRIED and "activepose" not in CARRIED[2]
+    kept = current_record(old)  # Fixed-View asks no assessor: its trial stands; ActivePose's is rerun
+    assert set(kept["methods"]) == {"fixed_view"} and set(old["methods"]) == {"fixed_view", "activepose"}
+    assert current_record({"version": 2, "methods": {"activepose": {}}}) is None
+    assert current_record({"version": 1, "methods": {"fixed_view": {}}}) is None
+    now = {"version": RESULTS_VERSION, "methods": {"activepose": {}}}
+    assert current_record(now) is now
+    # Table V: the methods whose estimation asks the assessor take the current version
+    assert version_of("activepose") == version_of("random_nbv+pose_servo") == ASM_V
+    assert version_of("fixed_view+pose_servo") < ASM_V and version_of("oracle+pose_servo") < ASM_V

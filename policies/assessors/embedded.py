@@ -7,10 +7,12 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
 
 **Self-supervised training, per object** (:func:`train_embedded`):
 
-1. ``n_views`` random views are rendered with
+1. ``n_views`` (840) random views are rendered with
    :class:`~activepose_envs.perception.views.ViewSampler` (part resting on the table in
    one of its stable poses, camera on the upper hemisphere at 0.3-0.5 m, random yaw,
-   roll and aim offset, D435 depth noise), plus the ``K = 48`` canonical views
+   roll and aim offset, D435 depth noise; view ``i`` from its own generator, labelled in
+   ``label_workers`` processes by :mod:`policies.assessors.labelling`: 0.10-0.13 s per view
+   on two cores, so 840 views fit the two-minute budget), plus the ``K = 48`` canonical views
    (:func:`~activepose_envs.perception.canonical.canonical_views`) whose U/A exemplars are
    thus part of the training set with their labels.
 2. The estimator runs on each view; its normalised entropy ``H`` is the label:
@@ -63,7 +65,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-CACHE_VERSION = 3  # 3: trained on ObjectScene crops lit like the workcell
+CACHE_VERSION = 4  # 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
 CROP_SIZE = 224
 
 
@@ -95,9 +97,13 @@ class EmbeddedConfig:
         l2_grid: candidate L2 strengths (on standardised features).
         calib_folds: folds for the out-of-fold decisions used to choose L2 and fit Platt scaling.
         standoff_m / elevation_deg: the ViewSampler ranges of the training views.
+        label_workers: processes that render and label the training views
+            (:func:`~policies.assessors.labelling.label_training_views`; ``None``:
+            ``$ACTIVEPOSE_LABEL_WORKERS`` or the machine's cores, at most 8).  Every count gives
+            the same views and labels, so it is not part of the model's cache key.
     """
 
-    n_views: int = 360
+    n_views: int = 840
     seed: int = 0
     label_threshold: float = 0.15
     label_softness: float = 0.06
@@ -112,12 +118,15 @@ class EmbeddedConfig:
     calib_folds: int = 4
     standoff_m: tuple[float, float] = (0.3, 0.5)
     elevation_deg: tuple[float, float] = (10.0, 85.0)
+    label_workers: int | None = None
 
     def __post_init__(self) -> None:
         if self.exemplars not in ("all", "canonical", "random"):
             raise ValueError(f"exemplars must be 'all', 'canonical' or 'random', got {self.exemplars!r}")
         if self.n_views < 0:
             raise ValueError("n_views must be >= 0")
+        if self.label_workers is not None and self.label_workers < 1:
+            raise ValueError(f"label_workers must be >= 1 (or None: the machine's cores), got {self.label_workers}")
         if self.label_softness < 0:
             raise ValueError(f"label_softness must be >= 0 (0 = hard labels), got {self.label_softness}")
         unknown = [f for f in self.feature_sets if f not in FEATURE_SETS]
@@ -125,7 +134,9 @@ class EmbeddedConfig:
             raise ValueError(f"feature_sets must name some of {sorted(FEATURE_SETS)}, got {self.feature_sets!r}")
 
     def digest(self) -> str:
+        """Content key of the settings that change the model (``label_workers`` does not)."""
         d = dataclasses.asdict(self)
+        d.pop("label_workers")
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -609,13 +620,14 @@ def render_labelled_views(part, estimator, n: int, seed: int, config: EmbeddedCo
 
 
 def render_training_views(part, estimator, n: int, seed: int, config: EmbeddedConfig = EmbeddedConfig()):
-    """``n`` random views -> (crops, entropies, top-1 wrong (bool)); the views themselves are not kept."""
-    crops, H, W = [], [], []
-    for crop, h, wrong, _, _ in _labelled_views(part, estimator, n, seed, config):
-        crops.append(crop)
-        H.append(h)
-        W.append(wrong)
-    return _stack(crops), np.asarray(H, dtype=float), np.asarray(W, dtype=bool)
+    """``n`` random training views -> (crops, entropies, top-1 wrong (bool)), labelled in
+    ``config.label_workers`` processes; view ``i`` is drawn from ``default_rng([seed, i])``
+    (:func:`~policies.assessors.labelling.view_rng`), so the set does not depend on the worker count."""
+    from .labelling import SamplerSettings, label_training_views
+
+    settings = SamplerSettings(tuple(config.standoff_m), tuple(config.elevation_deg), tuple(config.error_tol))
+    res = label_training_views(part, estimator, n, seed, settings, workers=config.label_workers)
+    return res.crops, res.entropy, res.wrong
 
 
 def _rot90_augment(crops: NDArray[np.uint8]) -> NDArray[np.uint8]:
