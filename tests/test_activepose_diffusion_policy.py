@@ -88,6 +88,29 @@ def test_sampled_future_is_in_the_base_frame_and_select_action_executes_its_tail
     np.testing.assert_allclose(expected[-1, :3], future[0, -1, :3].numpy(), atol=1e-5)  # ends on bTe^{t+K}
 
 
+def test_select_action_with_several_samples_executes_the_tail_of_their_mean():
+    """``n_samples=3`` (``lerobot-eval --policy.n_samples=3``): the 3 horizons are denoised in one
+    batch and averaged (R6D re-orthonormalised), and the k_h targets are that mean's tail."""
+    policy = _policy(relative_frame="flange", n_samples=3)
+    s, e = _history(np.random.default_rng(4))
+    torch.manual_seed(11)
+    with torch.no_grad():
+        got = policy.diffusion.generate_actions({STATE: s, ENV: e})
+    torch.manual_seed(11)
+    with torch.no_grad():
+        three = policy.diffusion.sample_future({STATE: s.repeat(3, 1, 1), ENV: e.repeat(3, 1, 1)})
+    assert not torch.allclose(three[0], three[1])  # three different samples
+    mean = three.double().mean(dim=0).numpy()
+    mean = pose_to_vec9(vec9_to_pose(mean))
+    expected = receding_horizon_targets(vec9_to_pose(s[0, -1].double().numpy()), mean, policy.config.executed_tail)
+    assert got.shape == (1, 5, 9)
+    np.testing.assert_allclose(got[0].numpy(), expected, atol=1e-4)
+    with pytest.raises(ValueError, match="single sample"):
+        policy.diffusion.generate_actions({STATE: s, ENV: e}, noise=torch.zeros(1, 14, 9))
+    with pytest.raises(ValueError, match="n_samples"):
+        _policy(n_samples=0)
+
+
 def _moved(x: torch.Tensor, G: np.ndarray) -> torch.Tensor:
     """Poses ``x`` (B, T, >=9) with the rigid motion ``G`` (4x4) applied to each (extras kept)."""
     out = x.clone()

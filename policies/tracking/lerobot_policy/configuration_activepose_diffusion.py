@@ -44,6 +44,10 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
             inside the sampler's [-1, 1] clip range.
         executed_tail: ``k_h``, how many of the last predicted poses ``select_action`` executes
             (must equal ``n_action_steps``, the length of LeRobot's action queue).
+        n_samples: horizons ``select_action`` (``lerobot-eval``) samples per call and averages
+            (positions and R6D, re-orthonormalised) before taking the tail. 1: the paper's single
+            sample; ``DiffusionTrackerConfig``'s default execution is 2 horizons of 8 DDIM steps
+            (``--policy.n_samples=2 --policy.num_inference_steps=8``). Only execution is affected.
         observation_stride: dataset frames between two observed frames. 1: the dataset is at the
             control rate and the ``K`` predicted poses are one control period apart. ``s > 1``: the
             dataset was resampled to ``s`` times the control rate (``policies.teleop.resample
@@ -90,6 +94,7 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
     action_rotation_scale: float | None = None
     workspace_center: tuple[float, float, float] = (0.35, -0.18, 0.48)
     executed_tail: int = 5
+    n_samples: int = 1
     relative_frame: str = "translation"
     observation_stride: int = 1
     use_ema: bool = True
@@ -126,6 +131,8 @@ class ActivePoseDiffusionConfig(DiffusionConfig):
         K = self.prediction_horizon
         if K < 1:
             raise ValueError(f"horizon {self.horizon} must exceed n_obs_steps - 1 = {self.n_obs_steps - 1}")
+        if not isinstance(self.n_samples, int) or self.n_samples < 1:
+            raise ValueError(f"n_samples must be an integer >= 1 (horizons averaged per call), got {self.n_samples!r}")
         if not 1 <= self.executed_tail <= K:
             raise ValueError(f"executed_tail (k_h) must be in [1, K={K}], got {self.executed_tail}")
         if self.n_action_steps != self.executed_tail:

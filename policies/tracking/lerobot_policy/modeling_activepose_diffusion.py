@@ -133,11 +133,24 @@ class ActivePoseDiffusionModel(DiffusionModel):
 
     def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """The ``k_h`` flange targets of Alg. 2 ``(B, k_h, 9)``: the last ``k_h`` sampled poses,
-        time-parameterised from the current flange pose (see ``receding_horizon_targets``)."""
+        time-parameterised from the current flange pose (see ``receding_horizon_targets``); with
+        ``config.n_samples > 1`` the tail of the mean of that many sampled horizons."""
         from activepose_envs.geometry import vec9_to_pose
         from policies.tracking.diffusion import receding_horizon_targets
 
-        future = self.sample_future(batch, noise=noise).detach().cpu().numpy().astype(np.float64)
+        n = self.config.n_samples
+        if n > 1:
+            if noise is not None:
+                raise ValueError("noise can be given for a single sample per call only (config.n_samples=1)")
+            B = batch[OBS_STATE].shape[0]
+            rep = {k: (v.repeat_interleave(n, dim=0) if isinstance(v, Tensor) and v.shape[:1] == (B,) else v)
+                   for k, v in batch.items()}
+            futures = self.sample_future(rep).reshape(B, n, -1, 9)
+            mean = futures.mean(dim=1)  # R6D mean, re-orthonormalised (small spread: a good rotation mean)
+            future = torch.cat([mean[..., :3], matrix_to_r6d_torch(r6d_to_matrix_torch(mean[..., 3:9]))], dim=-1)
+        else:
+            future = self.sample_future(batch, noise=noise)
+        future = future.detach().cpu().numpy().astype(np.float64)
         current = batch[OBS_STATE][:, -1].detach().cpu().numpy().astype(np.float64)
         targets = [receding_horizon_targets(vec9_to_pose(c), f, self.config.executed_tail)
                    for c, f in zip(current, future)]
