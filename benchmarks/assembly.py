@@ -30,6 +30,7 @@ from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_
 DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
           "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)",
+          "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15 (NBV + diffusion tracker; ablation)",
           "oracle+pose_servo": "Reference: true pose handed over + Pose-Servo (privileged)"}
 CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out of view", "timeout")
 

@@ -9,7 +9,13 @@ fixed_view+world_camera    Fixed-View              the fixed world camera tracks
 fixed_view+pose_servo      Fixed-View              wrist camera, Pose-Servo
 random_nbv+pose_servo      Random-NBV              wrist camera, Pose-Servo
 activepose                 ActivePose (Alg. 1)     wrist camera, diffusion tracker
+activepose_stopH           ActivePose, stop also   wrist camera, diffusion tracker
+                           needs H < 0.15
 =========================  ======================  ==============================
+
+``activepose_stopH`` is an ablation, not one of the paper's methods: Alg. 1 with
+``ActivePoseConfig(stop_entropy=0.15)`` (stop only when ``p_amb < tau`` *and* the estimate's
+normalised entropy is below 0.15), the best row of the estimation benchmark's Table I.
 
 The estimation agents are :mod:`policies.estimation`'s (they drive phase 1 through
 :class:`~activepose_envs.envs.peg_in_hole.EstimationPhase`, unchanged). Without that
@@ -49,6 +55,7 @@ METHODS: dict[str, AssemblyMethod] = {m.name: m for m in (
     AssemblyMethod("fixed_view+pose_servo", "fixed_view", "pose_servo"),
     AssemblyMethod("random_nbv+pose_servo", "random_nbv", "pose_servo"),
     AssemblyMethod("activepose", "activepose", "diffusion"),
+    AssemblyMethod("activepose_stopH", "activepose_stopH", "diffusion"),  # ablation (module docstring)
     # Reference, not a method: the true pose handed over (privileged), i.e. what grasp, carry
     # and insertion achieve on their own.
     AssemblyMethod("oracle+pose_servo", "oracle", "pose_servo"),
