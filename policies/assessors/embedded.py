@@ -580,26 +580,21 @@ def cache_path(part, config: EmbeddedConfig, estimator=None) -> pathlib.Path:
                            f"-v{CACHE_VERSION}.npz")
 
 
-def _labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig):
-    """Yield (crop, entropy, top-1 wrong, view, hypotheses) for ``n`` random ViewSampler views,
-    skipping views with an empty mask or an invalid estimate (invalid = no pose: H = 1 would be
-    an artefact of the estimator, not of what the image shows)."""
-    from activepose_envs.geometry import pose_error
-    from activepose_envs.perception.crops import object_crop
-    from activepose_envs.perception.views import ViewSampler
+def _sampler_settings(config: EmbeddedConfig):
+    from .labelling import SamplerSettings
 
-    rng = np.random.default_rng(seed)
-    with ViewSampler(part, standoff_m=config.standoff_m, elevation_deg=config.elevation_deg) as vs:
-        for _ in range(n):
-            v = vs.sample(rng)
-            if v.mask_pixels < 20:
-                continue
-            hyp = estimator.estimate(v.obs)
-            if not hyp.valid:
-                continue
-            dt, dr = pose_error(hyp.best, v.T_cam_obj)
-            wrong = dt > config.error_tol[0] or dr > config.error_tol[1]
-            yield object_crop(v.obs.rgb, v.obs.mask, CROP_SIZE), float(hyp.entropy), bool(wrong), v, hyp
+    return SamplerSettings(tuple(config.standoff_m), tuple(config.elevation_deg), tuple(config.error_tol))
+
+
+def _labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig):
+    """Yield (crop, entropy, top-1 wrong, view, hypotheses) for ``n`` random ViewSampler views
+    drawn one after another from ``default_rng(seed)`` (the benchmarks' held-out sets), skipping
+    views with an empty mask or an invalid estimate."""
+    from .labelling import iter_labelled
+
+    for _, crop, h, wrong, v, hyp in iter_labelled(part, estimator, range(n), seed, _sampler_settings(config),
+                                                   sequential=True):
+        yield crop, h, wrong, v, hyp
 
 
 def _stack(crops: list) -> NDArray[np.uint8]:
@@ -623,10 +618,9 @@ def render_training_views(part, estimator, n: int, seed: int, config: EmbeddedCo
     """``n`` random training views -> (crops, entropies, top-1 wrong (bool)), labelled in
     ``config.label_workers`` processes; view ``i`` is drawn from ``default_rng([seed, i])``
     (:func:`~policies.assessors.labelling.view_rng`), so the set does not depend on the worker count."""
-    from .labelling import SamplerSettings, label_training_views
+    from .labelling import label_training_views
 
-    settings = SamplerSettings(tuple(config.standoff_m), tuple(config.elevation_deg), tuple(config.error_tol))
-    res = label_training_views(part, estimator, n, seed, settings, workers=config.label_workers)
+    res = label_training_views(part, estimator, n, seed, _sampler_settings(config), workers=config.label_workers)
     return res.crops, res.entropy, res.wrong
 
 

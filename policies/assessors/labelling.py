@@ -124,17 +124,21 @@ def rebuildable(estimator: Any) -> bool:
     return type(_base_estimator(estimator)) is RenderCompareEstimator
 
 
-def iter_labelled(part, estimator, indices, seed: int, settings: SamplerSettings) -> Iterator[tuple]:
+def iter_labelled(part, estimator, indices, seed: int, settings: SamplerSettings,
+                  sequential: bool = False) -> Iterator[tuple]:
     """Yield ``(index, crop, entropy, wrong, view, hypotheses)`` for the training views ``indices``
     of ``part`` (in this process), skipping views with < 20 mask pixels or an invalid estimate
-    (no pose: an entropy of 1 would be an artefact of the estimator, not of the image)."""
+    (no pose: an entropy of 1 would be an artefact of the estimator, not of the image).
+    ``sequential``: draw the views one after another from ``default_rng(seed)`` (how the
+    benchmarks' held-out sets are drawn) instead of view ``i`` from :func:`view_rng`."""
     from activepose_envs.geometry import pose_error
     from activepose_envs.perception.crops import object_crop
     from activepose_envs.perception.views import ViewSampler
 
+    shared = np.random.default_rng(seed) if sequential else None
     with ViewSampler(part, standoff_m=settings.standoff_m, elevation_deg=settings.elevation_deg) as vs:
         for i in indices:
-            v = vs.sample(view_rng(seed, i))
+            v = vs.sample(shared if shared is not None else view_rng(seed, i))
             if v.mask_pixels < 20:
                 continue
             hyp = estimator.estimate(v.obs)
