@@ -2,6 +2,7 @@
 
     python -m benchmarks.assembly [--methods fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose]
         [--trials 20] [--seed 0] [--workers 1] [--out DIR] [--checkpoint PATH] [--activepose-camera diffusion|pose_servo]
+        [--placement lying|lying_high_entropy]
 
 ``--methods oracle+pose_servo`` adds a privileged reference row (the true pose handed over):
 what the grasp, carry and insertion achieve without estimation errors.
@@ -44,10 +45,12 @@ def _setup(method_name: str, job: dict):
     import activepose_envs  # noqa: F401
     from policies.assembly.methods import METHODS, make_camera_policy, make_estimation_agent
 
-    key = (method_name, job.get("activepose_camera"), job.get("checkpoint"))
+    placement = job.get("placement", "lying")
+    key = (method_name, job.get("activepose_camera"), job.get("checkpoint"), placement)
     if key not in _CACHE:
         m = METHODS[method_name]
-        env = gym.make("ActivePose/PegInHole-v0", tracker_camera=m.tracker_camera, disable_env_checker=True)
+        env = gym.make("ActivePose/PegInHole-v0", tracker_camera=m.tracker_camera, placement=placement,
+                       disable_env_checker=True)
         camera = m.camera
         if method_name == "activepose" and job.get("activepose_camera"):
             camera = job["activepose_camera"]
@@ -117,7 +120,8 @@ def run_one(job: dict) -> dict:
     t0 = time.perf_counter()
     rec = run_episode(env, agent, camera_policy, seed=job["seed"])
     rec.update(key=job["key"], method=job["method"], seed=job["seed"], camera=camera, version=version_of(job["method"]),
-               agent=type(agent).__name__, wall_s=time.perf_counter() - t0, checkpoint_tag=job.get("checkpoint_tag", ""))
+               agent=type(agent).__name__, wall_s=time.perf_counter() - t0, checkpoint_tag=job.get("checkpoint_tag", ""),
+               placement=job.get("placement", "lying"))
     ckpt = getattr(getattr(camera_policy, "tracker", None), "checkpoint", None)
     if ckpt is not None:  # which diffusion checkpoint (path + content hash)
         from policies.tracking.diffusion import checkpoint_digest
@@ -167,6 +171,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", default=None, help="diffusion tracker pretrained_model folder (default: shipped)")
     ap.add_argument("--activepose-camera", default=None, choices=["diffusion", "pose_servo"],
                     help="override ActivePose's insertion-phase camera policy (default: diffusion)")
+    ap.add_argument("--placement", default="lying", choices=["lying", "lying_high_entropy"],
+                    help="the peg's start: any lying pose (default) or an ambiguous first view of one "
+                         "(writes assembly_lying_high_entropy.md)")
     args = ap.parse_args(argv)
     from policies.assembly.methods import METHODS
 
@@ -180,9 +187,10 @@ def main(argv: list[str] | None = None) -> None:
         return (args.activepose_camera or METHODS[m].camera) if m == "activepose" else METHODS[m].camera
 
     tag = {m: (_checkpoint_tag(args.checkpoint) if camera_of(m) == "diffusion" else "") for m in methods}
-    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{version_of(m)}",
+    where = "" if args.placement == "lying" else f"|{args.placement}"  # the default keeps its trial keys
+    jobs = [{"key": f"{m}|{s}|{args.activepose_camera if m == 'activepose' else ''}|{tag[m]}|v{version_of(m)}{where}",
              "method": m, "seed": s, "checkpoint": args.checkpoint, "activepose_camera": args.activepose_camera,
-             "checkpoint_tag": tag[m]}
+             "checkpoint_tag": tag[m], "placement": args.placement}
             for m in methods for s in range(args.seed, args.seed + args.trials)]
     from .common import load_done
 
@@ -204,6 +212,7 @@ def main(argv: list[str] | None = None) -> None:
 
     def current(r: dict) -> bool:  # this version, these methods and seeds; diffusion trials of this checkpoint
         return (r.get("version", 1) == version_of(r["method"]) and r["method"] in methods
+                and r.get("placement", "lying") == args.placement
                 and args.seed <= r["seed"] < args.seed + args.trials
                 and (r.get("camera") != "diffusion" or trial_tag(r) == _checkpoint_tag(args.checkpoint)))
 
@@ -221,6 +230,9 @@ def main(argv: list[str] | None = None) -> None:
         runs,
         "",
         f"- trials: {args.trials} per method, seeds {args.seed}..{args.seed + args.trials - 1} (paired across methods)",
+        f"- placement: `{args.placement}`" + (" (the peg lying, first seen from a high-entropy canonical view of its "
+                                              "lying resting poses: an ambiguous start, as the paper's)"
+                                              if args.placement == "lying_high_entropy" else " (any lying pose)"),
         "- env: `ActivePose/PegInHole-v0` (D-peg lying on the table, socket with 1 mm clearance per side at a random "
         "pose, part of the region outside the world camera's view); SR = seated within 2 mm of the floor, aligned, "
         "peak contact force < 80 N; 95% Wilson intervals",
@@ -230,8 +242,9 @@ def main(argv: list[str] | None = None) -> None:
            "content hash + the tracker's execution, `DiffusionTrackerConfig.trial_tag`)"]
           if any(camera_of(m) == "diffusion" for m in methods) else []),
     ])
-    write_table("assembly", header, rows, intro, args.out)
-    md = args.out / "assembly.md"
+    name = "assembly" if args.placement == "lying" else f"assembly_{args.placement}"
+    write_table(name, header, rows, intro, args.out)
+    md = args.out / f"{name}.md"
     with open(md, "a") as f:
         f.write("\n## Failed trials\n\n| method | seed | cause | estimate within 5 mm / 5 deg | grasp error (deg) | "
                 "insertion (mm) | socket in world view |\n|---|---|---|---|---|---|---|\n")

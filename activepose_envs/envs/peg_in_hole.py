@@ -4,8 +4,9 @@ One episode has two phases.
 
 **1. Estimate** (exactly ``ActivePose/Estimation-v0``, inherited from
 :class:`~activepose_envs.envs.estimation.EstimationEnv`): the D-peg lies on the table in a
-random resting pose (lying poses only: it must be picked from above), the wrist camera
-views it; actions are ``{"camera_pose", "object_pose", "stop"}``, observations the wrist
+random resting pose (lying poses only: it must be picked from above; ``placement=
+"lying_high_entropy"`` starts the camera at one of the lying poses' high-entropy canonical views
+instead, the paper's ambiguous start), the wrist camera views it; actions are ``{"camera_pose", "object_pose", "stop"}``, observations the wrist
 RGB-D dict. An estimation agent drives this phase unchanged (wrap the env in
 :class:`EstimationPhase` if the agent expects the episode to end at ``stop``).
 
@@ -130,7 +131,8 @@ class LyingPlacement(RandomPlacement):
 
     def __call__(self, env, rng: np.random.Generator) -> PlacementSample:
         stable: StablePoses = env.stable_poses
-        lying = np.array([abs(T[2, 2]) < np.sin(np.radians(self.max_axis_tilt_deg)) for T in stable.transforms])
+        lying = np.zeros(len(stable.probs), dtype=bool)
+        lying[lying_indices(stable, self.max_axis_tilt_deg)] = True
         p = np.where(lying, stable.probs, 0.0)
         p = p / p.sum()
         i = int(rng.choice(len(p), p=p))
@@ -142,6 +144,40 @@ class LyingPlacement(RandomPlacement):
         az = np.radians(rng.uniform(*self.azimuth_deg))
         d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         return PlacementSample(T, d, float(rng.uniform(*self.standoff)))
+
+
+def lying_indices(stable: StablePoses, max_axis_tilt_deg: float = 20.0) -> list[int]:
+    """The resting poses of ``stable`` in which the peg lies (its axis within ``max_axis_tilt_deg``
+    of the table), most probable first: the ones a top-down grasp can pick it from."""
+    return [i for i, T in enumerate(stable.transforms) if abs(T[2, 2]) < np.sin(np.radians(max_axis_tilt_deg))]
+
+
+def _lying_high_entropy_placement(**kwargs):
+    """``placement="lying_high_entropy"``: :class:`LyingHighEntropyPlacement` (built lazily: it
+    needs the estimator's canonical views)."""
+    from ..perception.high_entropy import HighEntropyPlacement
+
+    @dataclass(frozen=True)
+    class LyingHighEntropyPlacement(HighEntropyPlacement):
+        """The paper's ambiguous start for the peg: lying (as :class:`LyingPlacement`) and first
+        seen from one of the high-entropy canonical views of its lying resting poses (the flat of
+        the D hidden), so the grasp-time estimate is ambiguous by construction."""
+
+        max_axis_tilt_deg: float = 20.0
+        max_rest_poses: int = 3
+
+        def rest_indices(self, env) -> list[int]:
+            lying = [i for i in lying_indices(env.stable_poses, self.max_axis_tilt_deg)
+                     if env.stable_poses.probs[i] >= self.min_prob][: self.max_rest_poses]
+            if not lying:
+                raise RuntimeError("PegInHole-v0: the peg has no lying resting pose to start from")
+            return lying
+
+    return LyingHighEntropyPlacement(**kwargs)
+
+
+#: ``placement=`` names of PegInHole-v0 (anything else: a Placement instance)
+PLACEMENTS = ("lying", "lying_high_entropy")
 
 
 class PegInHoleEnv(EstimationEnv):
@@ -156,7 +192,11 @@ class PegInHoleEnv(EstimationEnv):
             raise ValueError("PegInHole-v0 is built around the library 'peg' and its socket; do not pass object=")
         self.task = config or PegInHoleConfig()
         self.socket_part: Part = make_socket(self.task.clearance)
-        place = LyingPlacement() if placement == "lying" else placement
+        if isinstance(placement, str) and placement not in PLACEMENTS:
+            raise ValueError(f"PegInHole-v0 placement must be one of {PLACEMENTS} (the peg is picked from above, so it "
+                             f"lies) or a Placement instance, got {placement!r}")
+        place = (LyingPlacement() if placement == "lying"
+                 else _lying_high_entropy_placement() if placement == "lying_high_entropy" else placement)
         wc = workcell_config or PEG_IN_HOLE_WORKCELL
         super().__init__(object="peg", placement=place, workcell_config=wc, **kwargs)
         self._init_kwargs.update(placement=placement, tracker_camera=tracker_camera, config=config,

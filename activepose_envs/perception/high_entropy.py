@@ -33,16 +33,21 @@ class HighEntropyPlacement:
     min_prob: float = 0.05
     config: CanonicalConfig = CanonicalConfig()
 
+    def rest_indices(self, env) -> list[int]:
+        """The resting poses (indices into ``env.stable_poses``) the part may be placed in: the
+        ``max_rest_poses`` most likely ones with probability >= ``min_prob`` (at least the first)."""
+        stable: StablePoses = env.stable_poses
+        n = sum(1 for p in stable.probs[: self.max_rest_poses] if p >= self.min_prob) or 1
+        return list(range(n))
+
     def viewpoints(self, env) -> tuple[list[CanonicalViews], NDArray[np.int64]]:
-        """The canonical views per resting pose and the ``(rest index, view index)`` pairs
-        that count as high-entropy (cached on the env)."""
+        """The canonical views per resting pose and the ``(position in rest_indices, view index)``
+        pairs that count as high-entropy (cached on the env)."""
         cached = getattr(env, "_high_entropy_cache", None)
         if cached is not None:
             return cached
-        stable: StablePoses = env.stable_poses
-        n = sum(1 for p in stable.probs[: self.max_rest_poses] if p >= self.min_prob) or 1
         views = [canonical_views(env.part, env.estimator, dataclasses.replace(self.config, stable_index=i))
-                 for i in range(n)]
+                 for i in self.rest_indices(env)]
         H = np.concatenate([v.entropies for v in views])
         idx = np.array([(i, k) for i, v in enumerate(views) for k in range(len(v.entropies))], dtype=np.int64)
         thr = max(float(np.quantile(H, self.quantile)), self.min_entropy)
