@@ -97,16 +97,18 @@ def _checkpoint_tag(checkpoint: str | None) -> str:
     return digest + (f"+{execution}" if execution else "")
 
 
-def _runs_of_version(log: str, version: int) -> str:
+def _runs_of_version(log: str, version: int, placement: str = "lying") -> str:
     """The entries of ``assembly_runs.md`` that added trials of results ``version`` (entries
-    written before the version was logged belong to version 2 or older)."""
+    written before the version was logged belong to version 2 or older) with the peg's
+    ``placement`` (its ``--placement``; entries without one: ``lying``)."""
     import re
 
     entries = [e.strip() for e in re.split(r"\n(?=\d+ trial\(s\) )", "\n" + log) if e.strip()]
     keep = []
     for e in entries:
         m = re.match(r"\d+ trial\(s\) \(results version (\d+)\)", e)
-        if (int(m.group(1)) if m else 2) == version:
+        p = re.search(r"--placement[ =](\S+?)`", e) or re.search(r"--placement[ =](\S+)", e)
+        if (int(m.group(1)) if m else 2) == version and (p.group(1) if p else "lying") == placement:
             keep.append(e)
     return "\n\n".join(keep)
 
@@ -218,7 +220,7 @@ def main(argv: list[str] | None = None) -> None:
 
     results = [r for r in load_done(jsonl).values() if current(r)]
     header, rows, failures = summarise(results, methods)
-    runs = "\n\n".join(filter(None, (_runs_of_version(runs_log.read_text(), v)
+    runs = "\n\n".join(filter(None, (_runs_of_version(runs_log.read_text(), v, args.placement)
                                       for v in sorted({version_of(m) for m in methods})))) if runs_log.is_file() else ""
     runs = runs or provenance("benchmarks.assembly")
     intro = "\n".join([
