@@ -54,6 +54,21 @@ def test_a_failing_worker_is_reported_not_lost(peg, monkeypatch, tmp_path):
     np.testing.assert_array_equal(got.entropy, ref.entropy)
 
 
+def test_a_hanging_worker_is_killed_and_its_views_relabelled(peg, monkeypatch, tmp_path):
+    part, est = peg
+    monkeypatch.setattr(labelling, "MIN_VIEWS_PER_WORKER", 4)
+    monkeypatch.setattr(labelling, "WORKER_GRACE_S", 2.0)
+    hang = tmp_path / "python"  # claims the first block, then never finishes
+    hang.write_text("#!/bin/bash\nset -C\necho -n 1 > \"$(dirname \"$3\")/claims/0\"\nexec sleep 60\n")
+    hang.chmod(0o755)
+    monkeypatch.setattr(labelling.sys, "executable", str(hang))
+    with pytest.warns(LabellingWarning, match="still running"):
+        got = label_training_views(part, est, 8, seed=0, workers=2)
+    ref = label_training_views(part, est, 8, seed=0, workers=1)
+    np.testing.assert_array_equal(got.index, ref.index)
+    np.testing.assert_array_equal(got.crops, ref.crops)
+
+
 def test_claims_split_the_views_exactly(tmp_path):
     gens = [claimed_views(tmp_path, 10, block=3), claimed_views(tmp_path, 10, block=3)]
     got: list[list[int]] = [[], []]

@@ -17,7 +17,8 @@ The workers are fresh interpreters (``python -m policies.assessors.labelling JOB
 ``if __name__ == "__main__"`` guard, and no EGL context or thread is forked.  The parent labels
 views while they start: every process takes the next unclaimed block of :data:`CLAIM_BLOCK`
 views (an exclusive file creation in a shared temporary folder) until none is left, so a late
-or slow process simply labels fewer.  Nothing is lost when a worker fails: a
+or slow process simply labels fewer.  Nothing is lost when a worker fails (or is still running
+:data:`WORKER_GRACE_S` after the others finished: it is killed): a
 :class:`LabellingWarning` gives its exit status and the end of its stderr, and the blocks it
 had claimed are labelled again in this process (the same views, so the same result); an
 interrupted parent kills its workers.  Estimators other than
@@ -49,6 +50,9 @@ WORKERS_ENV = "ACTIVEPOSE_LABEL_WORKERS"
 MIN_VIEWS_PER_WORKER = 48
 #: views per claim: the processes take the next unclaimed block as they go (work sharing)
 CLAIM_BLOCK = 4
+#: seconds a worker may still run after this process has labelled its own share (its start-up
+#: plus one block take ~10 s); a worker still running then is killed and its views relabelled here
+WORKER_GRACE_S = 300.0
 
 
 class LabellingWarning(RuntimeWarning):
@@ -254,7 +258,12 @@ def _start_worker(tmp: pathlib.Path, k: int):
 def _collect(proc: subprocess.Popen, k: int, out: pathlib.Path, err: pathlib.Path
              ) -> tuple[LabelledCrops | None, str]:
     """Worker ``k``'s labelled views, or ``None`` and what went wrong."""
-    rc = proc.wait()
+    try:
+        rc = proc.wait(timeout=WORKER_GRACE_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return None, f"labelling worker {k} was still running {WORKER_GRACE_S:.0f} s after the others finished (killed)"
     if rc == 0 and out.is_file():
         try:
             with np.load(out) as z:
