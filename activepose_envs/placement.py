@@ -42,6 +42,12 @@ class StablePoses:
         T[:, :2, 3] = 0.0
         return cls(T, p)
 
+    def lying(self, max_axis_tilt_deg: float = 20.0) -> list[int]:
+        """The resting poses in which the part's z axis lies within ``max_axis_tilt_deg`` of the
+        table (e.g. a peg a top-down grasp can pick), most probable first."""
+        s = np.sin(np.radians(max_axis_tilt_deg))
+        return [i for i, T in enumerate(self.transforms) if abs(T[2, 2]) < s]
+
 
 @dataclass
 class PlacementSample:

@@ -107,7 +107,7 @@ def _runs_of_version(log: str, version: int, placement: str = "lying") -> str:
     keep = []
     for e in entries:
         m = re.match(r"\d+ trial\(s\) \(results version (\d+)\)", e)
-        p = re.search(r"--placement[ =](\S+?)`", e) or re.search(r"--placement[ =](\S+)", e)
+        p = re.search(r"--placement[ =]([\w-]+)", e)
         if (int(m.group(1)) if m else 2) == version and (p.group(1) if p else "lying") == placement:
             keep.append(e)
     return "\n\n".join(keep)

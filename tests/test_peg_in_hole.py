@@ -142,7 +142,6 @@ def test_ambiguous_start_places_the_peg_lying_and_hides_its_flat():
     """``placement="lying_high_entropy"`` (the paper's ambiguous grasp-time view): the peg lies
     (its axis within 20 deg of the table, so a top-down grasp can pick it) and the first view is
     one the estimator cannot disambiguate (normalised entropy well above the 0.15 label)."""
-    from activepose_envs.envs.peg_in_hole import lying_indices
     from activepose_envs.perception.estimator import Observation
 
     e = gym.make("ActivePose/PegInHole-v0", placement="lying_high_entropy", disable_env_checker=True)
@@ -154,7 +153,7 @@ def test_ambiguous_start_places_the_peg_lying_and_hides_its_flat():
         assert abs(T[2, 2]) < np.sin(np.radians(20.0))  # lying: the peg's axis (z) horizontal
         H.append(u.estimator.estimate(Observation.from_env(obs)).entropy)
     assert min(H) > 0.1 and np.mean(H) > 0.3, H
-    assert set(lying_indices(u.stable_poses)) >= {0, 1, 2}
+    assert set(u.stable_poses.lying()) >= {0, 1, 2}
     e.close()
     with pytest.raises(ValueError, match="placement must be one of"):
         gym.make("ActivePose/PegInHole-v0", placement="standing", disable_env_checker=True)

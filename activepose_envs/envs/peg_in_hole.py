@@ -132,7 +132,7 @@ class LyingPlacement(RandomPlacement):
     def __call__(self, env, rng: np.random.Generator) -> PlacementSample:
         stable: StablePoses = env.stable_poses
         lying = np.zeros(len(stable.probs), dtype=bool)
-        lying[lying_indices(stable, self.max_axis_tilt_deg)] = True
+        lying[stable.lying(self.max_axis_tilt_deg)] = True
         p = np.where(lying, stable.probs, 0.0)
         p = p / p.sum()
         i = int(rng.choice(len(p), p=p))
@@ -144,36 +144,6 @@ class LyingPlacement(RandomPlacement):
         az = np.radians(rng.uniform(*self.azimuth_deg))
         d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         return PlacementSample(T, d, float(rng.uniform(*self.standoff)))
-
-
-def lying_indices(stable: StablePoses, max_axis_tilt_deg: float = 20.0) -> list[int]:
-    """The resting poses of ``stable`` in which the peg lies (its axis within ``max_axis_tilt_deg``
-    of the table), most probable first: the ones a top-down grasp can pick it from."""
-    return [i for i, T in enumerate(stable.transforms) if abs(T[2, 2]) < np.sin(np.radians(max_axis_tilt_deg))]
-
-
-def _lying_high_entropy_placement(**kwargs):
-    """``placement="lying_high_entropy"``: :class:`LyingHighEntropyPlacement` (built lazily: it
-    needs the estimator's canonical views)."""
-    from ..perception.high_entropy import HighEntropyPlacement
-
-    @dataclass(frozen=True)
-    class LyingHighEntropyPlacement(HighEntropyPlacement):
-        """The paper's ambiguous start for the peg: lying (as :class:`LyingPlacement`) and first
-        seen from one of the high-entropy canonical views of its lying resting poses (the flat of
-        the D hidden), so the grasp-time estimate is ambiguous by construction."""
-
-        max_axis_tilt_deg: float = 20.0
-        max_rest_poses: int = 3
-
-        def rest_indices(self, env) -> list[int]:
-            lying = [i for i in lying_indices(env.stable_poses, self.max_axis_tilt_deg)
-                     if env.stable_poses.probs[i] >= self.min_prob][: self.max_rest_poses]
-            if not lying:
-                raise RuntimeError("PegInHole-v0: the peg has no lying resting pose to start from")
-            return lying
-
-    return LyingHighEntropyPlacement(**kwargs)
 
 
 #: ``placement=`` names of PegInHole-v0 (anything else: a Placement instance)
@@ -195,8 +165,14 @@ class PegInHoleEnv(EstimationEnv):
         if isinstance(placement, str) and placement not in PLACEMENTS:
             raise ValueError(f"PegInHole-v0 placement must be one of {PLACEMENTS} (the peg is picked from above, so it "
                              f"lies) or a Placement instance, got {placement!r}")
-        place = (LyingPlacement() if placement == "lying"
-                 else _lying_high_entropy_placement() if placement == "lying_high_entropy" else placement)
+        if placement == "lying":
+            place = LyingPlacement()
+        elif placement == "lying_high_entropy":  # the paper's ambiguous start, among the lying poses
+            from ..perception.high_entropy import HighEntropyPlacement
+
+            place = HighEntropyPlacement(max_axis_tilt_deg=LyingPlacement.max_axis_tilt_deg)
+        else:
+            place = placement
         wc = workcell_config or PEG_IN_HOLE_WORKCELL
         super().__init__(object="peg", placement=place, workcell_config=wc, **kwargs)
         self._init_kwargs.update(placement=placement, tracker_camera=tracker_camera, config=config,

@@ -134,6 +134,16 @@ def cache_key(part: Part, config: CanonicalConfig, estimator_digest: str) -> str
     return f"{part.content_hash[:16]}-{config.digest()}-{estimator_digest[:12]}-v{CACHE_VERSION}"
 
 
+def underlying_estimator(estimator: PoseEstimator | None) -> PoseEstimator | None:
+    """The estimator whose results ``estimator`` returns: followed through ``behaves_as``
+    (a wrapper that returns exactly what the estimator it delegates to returns, e.g. a memo
+    or a timer, exposes that estimator as ``behaves_as``)."""
+    seen = 0
+    while estimator is not None and getattr(estimator, "behaves_as", None) is not None and seen < 16:
+        estimator, seen = estimator.behaves_as, seen + 1
+    return estimator
+
+
 def estimator_digest(estimator: PoseEstimator | None) -> str:
     """Content key of an estimator's behaviour: its type and config (``threads`` excluded: it
     does not change the result). ``None`` = the default :class:`RenderCompareEstimator`.
@@ -143,9 +153,7 @@ def estimator_digest(estimator: PoseEstimator | None) -> str:
     estimator's behaviour are shared instead of recomputed."""
     import dataclasses
 
-    seen = 0
-    while estimator is not None and getattr(estimator, "behaves_as", None) is not None and seen < 16:
-        estimator, seen = estimator.behaves_as, seen + 1
+    estimator = underlying_estimator(estimator)
     if estimator is None:
         from .estimator import EstimatorConfig, RenderCompareEstimator
 

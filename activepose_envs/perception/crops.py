@@ -7,7 +7,11 @@ from numpy.typing import NDArray
 from PIL import Image
 
 
-def object_crop(rgb: NDArray[np.uint8], mask: NDArray, size: int = 224, margin: float = 0.15) -> NDArray[np.uint8]:
+#: the assessor's input size (paper: the crop resized to 224 x 224)
+CROP_SIZE = 224
+
+
+def object_crop(rgb: NDArray[np.uint8], mask: NDArray, size: int = CROP_SIZE, margin: float = 0.15) -> NDArray[np.uint8]:
     """Square crop around the mask's bounding box (``margin`` of its size on each side),
     resized to ``size x size``. Parts of the square outside the image are black.
 

@@ -32,13 +32,23 @@ class HighEntropyPlacement:
     max_rest_poses: int = 3
     min_prob: float = 0.05
     config: CanonicalConfig = CanonicalConfig()
+    #: only resting poses in which the part's z axis lies within this many degrees of the table
+    #: (:meth:`StablePoses.lying`; PegInHole-v0's ``"lying_high_entropy"``); None: any
+    max_axis_tilt_deg: float | None = None
 
     def rest_indices(self, env) -> list[int]:
         """The resting poses (indices into ``env.stable_poses``) the part may be placed in: the
-        ``max_rest_poses`` most likely ones with probability >= ``min_prob`` (at least the first)."""
+        ``max_rest_poses`` most likely ones with probability >= ``min_prob`` (at least the first),
+        among the lying ones if ``max_axis_tilt_deg`` is set (an error if there are none)."""
         stable: StablePoses = env.stable_poses
-        n = sum(1 for p in stable.probs[: self.max_rest_poses] if p >= self.min_prob) or 1
-        return list(range(n))
+        if self.max_axis_tilt_deg is None:
+            n = sum(1 for p in stable.probs[: self.max_rest_poses] if p >= self.min_prob) or 1
+            return list(range(n))
+        lying = [i for i in stable.lying(self.max_axis_tilt_deg) if stable.probs[i] >= self.min_prob]
+        if not lying:
+            raise RuntimeError(f"{env.part.name!r} has no resting pose within {self.max_axis_tilt_deg} deg of lying "
+                               f"with probability >= {self.min_prob}")
+        return lying[: self.max_rest_poses]
 
     def viewpoints(self, env) -> tuple[list[CanonicalViews], NDArray[np.int64]]:
         """The canonical views per resting pose and the ``(position in rest_indices, view index)``

@@ -66,6 +66,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 CACHE_VERSION = 4  # 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
+#: = activepose_envs.perception.crops.CROP_SIZE, object_crop's size (not imported here: importing
+#: activepose_envs.perception loads the estimator and MuJoCo, which this module only needs to train)
 CROP_SIZE = 224
 
 
@@ -586,27 +588,20 @@ def _sampler_settings(config: EmbeddedConfig):
     return SamplerSettings(tuple(config.standoff_m), tuple(config.elevation_deg), tuple(config.error_tol))
 
 
-def _labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig):
-    """Yield (crop, entropy, top-1 wrong, view, hypotheses) for ``n`` random ViewSampler views
-    drawn one after another from ``default_rng(seed)`` (the benchmarks' held-out sets), skipping
-    views with an empty mask or an invalid estimate."""
-    from .labelling import iter_labelled
-
-    for _, crop, h, wrong, v, hyp in iter_labelled(part, estimator, range(n), seed, _sampler_settings(config),
-                                                   sequential=True):
-        yield crop, h, wrong, v, hyp
-
-
 def _stack(crops: list) -> NDArray[np.uint8]:
     return np.stack(crops) if crops else np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.uint8)
 
 
 def render_labelled_views(part, estimator, n: int, seed: int, config: EmbeddedConfig = EmbeddedConfig(),
                           keep_views: bool = False):
-    """``n`` random ViewSampler views -> (crops (n', 224, 224, 3), entropies, [(view, hypotheses)] or None).
-    Views with an empty mask or an invalid estimate are dropped."""
+    """``n`` random ViewSampler views drawn one after another from ``default_rng(seed)`` (the
+    benchmarks' held-out sets) -> (crops (n', 224, 224, 3), entropies, [(view, hypotheses)] or
+    None). Views with an empty mask or an invalid estimate are dropped."""
+    from .labelling import iter_labelled
+
     crops, H, views = [], [], []
-    for crop, h, _, v, hyp in _labelled_views(part, estimator, n, seed, config):
+    for _, crop, h, _, v, hyp in iter_labelled(part, estimator, range(n), seed, _sampler_settings(config),
+                                               sequential=True):
         crops.append(crop)
         H.append(h)
         if keep_views:

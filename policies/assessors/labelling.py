@@ -43,7 +43,8 @@ from typing import Any, Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-CROP_SIZE = 224
+from .embedded import CROP_SIZE
+
 #: environment variable that sets the default number of labelling processes
 WORKERS_ENV = "ACTIVEPOSE_LABEL_WORKERS"
 #: below this many views per worker, starting a process (~5 s of imports) costs more than it saves
@@ -113,19 +114,12 @@ def default_workers() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
-def _base_estimator(estimator: Any) -> Any:
-    """The estimator whose results ``estimator`` returns (through ``behaves_as`` wrappers)."""
-    seen = 0
-    while getattr(estimator, "behaves_as", None) is not None and seen < 16:
-        estimator, seen = estimator.behaves_as, seen + 1
-    return estimator
-
-
 def rebuildable(estimator: Any) -> bool:
     """Whether a worker process can rebuild ``estimator`` (a :class:`RenderCompareEstimator`)."""
     from activepose_envs.perception import RenderCompareEstimator
+    from activepose_envs.perception.canonical import underlying_estimator
 
-    return type(_base_estimator(estimator)) is RenderCompareEstimator
+    return type(underlying_estimator(estimator)) is RenderCompareEstimator
 
 
 def iter_labelled(part, estimator, indices, seed: int, settings: SamplerSettings,
@@ -165,8 +159,9 @@ def label_in_process(part, estimator, indices, seed: int, settings: SamplerSetti
 def _single_thread(estimator: Any):
     """A one-thread :class:`RenderCompareEstimator` with ``estimator``'s config (same results)."""
     from activepose_envs.perception import RenderCompareEstimator
+    from activepose_envs.perception.canonical import underlying_estimator
 
-    base = _base_estimator(estimator)
+    base = underlying_estimator(estimator)
     if base.config.threads == 1:
         return base
     return RenderCompareEstimator(base.mesh, dataclasses.replace(base.config, threads=1))

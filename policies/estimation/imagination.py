@@ -26,10 +26,9 @@ from activepose_envs.camera import CameraIntrinsics
 from activepose_envs.depth_noise import D435NoiseConfig
 from activepose_envs.geometry import invert
 from activepose_envs.object_scene import ObjectScene, ObjectSceneConfig
-from activepose_envs.perception.crops import object_crop
+from activepose_envs.perception.crops import CROP_SIZE, object_crop
 from activepose_envs.perception.protocol import Observation
 
-CROP_SIZE = 224
 CROP_MARGIN = 0.15  # object_crop's default margin: the window must contain the whole crop square
 
 
