@@ -2,7 +2,7 @@
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
                                    [--train-views N] [--env-views N] [--noise-draws R] [--no-ablations] [--reuse]
-                                   [--latency-only]
+                                   [--no-cnn] [--latency-only]
 
 Per part (default: the four library parts and two unseen CAD parts written as STLs in
 millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
@@ -228,6 +228,13 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
 def env_view_metrics(part, estimator, model, n: int, label_threshold: float, seed0: int = 5000) -> dict[str, float]:
     """AUROC (entropy label, estimator wrong) and ECE of ``model`` on ``n`` real wrist-camera
     crops of ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements)."""
+    return score_env_views(model, env_views(part, estimator, n, seed0), label_threshold)
+
+
+def env_views(part, estimator, n: int, seed0: int = 5000) -> tuple[list, list, list]:
+    """(crops, entropies, top-1 wrong) of up to ``n`` real wrist-camera observations of
+    ``ActivePose/Estimation-v0`` (alternating random / high-entropy placements, env seeds
+    ``seed0 + i``; views with < 20 mask pixels or an invalid estimate skipped)."""
     import gymnasium as gym
 
     from activepose_envs.perception import Observation
@@ -253,6 +260,12 @@ def env_view_metrics(part, estimator, model, n: int, label_threshold: float, see
     finally:
         for env in envs.values():
             env.close()
+    return crops, H, wrong
+
+
+def score_env_views(model, views: tuple[list, list, list], label_threshold: float) -> dict[str, float]:
+    """:func:`env_view_metrics` of ``model`` on views from :func:`env_views`."""
+    crops, H, wrong = views
     if not crops:
         return {"n": 0, "auroc_ent": float("nan"), "auroc_wrong": float("nan"), "ece": float("nan"),
                 "n_amb": 0, "n_wrong": 0}
@@ -278,6 +291,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
     ap.add_argument("--latency-only", action="store_true",
                     help="only time assess() (wall and CPU) of the cached embedded models -> ambiguity_latency.md")
+    ap.add_argument("--no-cnn", action="store_true",
+                    help="skip the '+CNN' columns (the model with the optional polar CNN stacked on the features)")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
 
@@ -307,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
     out = pathlib.Path(args.out or RESULTS_DIR)
     if args.latency_only:
         return _latency_table(objects, cfg, args, out)
-    rows, panels = [], []
+    rows, panels, cnn_panels = [], [], []
     for i, obj in enumerate(objects):
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
@@ -338,6 +353,10 @@ def main(argv: list[str] | None = None) -> None:
             model.assess(b)
             lat.append(getattr(model, "last_latency_s", np.nan))
         lat_ms = 1e3 * float(np.median(lat[2:]))
+        stacked = None
+        if args.assessor == "embedded" and not args.no_cnn:
+            stacked = _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc)
+            cnn_panels.append((part.name, *reliability(stacked["p"], y.astype(float))[::-1]))
         abl = {}
         if args.assessor == "embedded" and not args.no_ablations:
             for mode in ("canonical", "random"):
@@ -360,8 +379,15 @@ def main(argv: list[str] | None = None) -> None:
                     nc["ceil_ent"], nc["ceil_wrong"], nc["auroc_ent_avg"], nc["auroc_wrong_rate"],
                     nc["auroc_ent_clean"], nc["auroc_wrong_clean"]]
         if args.env_views > 0:
-            ev = env_view_metrics(part, est, model, args.env_views, cfg.label_threshold)
+            envv = env_views(part, est, args.env_views)
+            ev = score_env_views(model, envv, cfg.label_threshold)
             row += [ev["n"], ev["n_amb"], ev["n_wrong"], ev["auroc_ent"], ev["auroc_wrong"], ev["ece"]]
+        if stacked is not None:
+            row += [stacked[k] for k in ("auroc_ent", "auroc_wrong", "ci_ent", "ci_wrong", "auroc_ent_avg",
+                                         "auroc_wrong_rate", "ece", "ms_call", "fit_s", "cnn_weight")]
+            if args.env_views > 0:
+                ev2 = score_env_views(stacked["model"], envv, cfg.label_threshold)
+                row += [ev2["auroc_ent"], ev2["auroc_wrong"], ev2["ece"]]
         if abl:
             row += [abl["canonical"][0], abl["canonical"][1], abl["random"][0], abl["random"][1]]
         rows.append(row)
@@ -377,6 +403,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.env_views > 0:
             header += ["env views", "env ambiguous", "env top-1 wrong", "env AUROC entropy label",
                        "env AUROC estimator wrong", "env ECE"]
+        if stacked is not None:
+            header += ["+CNN AUROC entropy label", "+CNN AUROC estimator wrong", "+CNN 95% CI entropy",
+                       "+CNN 95% CI wrong", "+CNN AUROC entropy (noise-avg label)", "+CNN AUROC wrong (rate >= 0.5)",
+                       "+CNN ECE", "+CNN ms/call (M=12) median", "+CNN fit s", "+CNN stacking weight"]
+            if args.env_views > 0:
+                header += ["+CNN env AUROC entropy label", "+CNN env AUROC estimator wrong", "+CNN env ECE"]
         if abl:
             header += ["AUROC ent (2+2 canonical)", "AUROC wrong (2+2 canonical)", "AUROC ent (2+2 random)",
                        "AUROC wrong (2+2 random)"]
@@ -407,9 +439,46 @@ def main(argv: list[str] | None = None) -> None:
             f"(error_tol={cfg.error_tol}), feature_sets={list(cfg.feature_sets)}, l2_grid={list(cfg.l2_grid)}, "
             f"calib_folds={cfg.calib_folds}; see policies/assessors/embedded.py.",
         ])
+        if stacked is not None:
+            intro += ("\n\n'+CNN' columns: the same part's model with the optional polar CNN stacked on the hand "
+                      "features (`EmbeddedConfig(cnn=PolarCNNConfig())`, policies/assessors/polar_cnn.py), fitted on "
+                      "the same labelled training crops (fit s: its whole fit, CNN included), scored on the same "
+                      "held-out and env views; reliability diagram: ambiguity_reliability_cnn.png.")
         write_table("ambiguity", header, rows, intro, out)
         draw_reliability(panels, out / "ambiguity_reliability.png")
+        if cnn_panels:
+            draw_reliability(cnn_panels, out / "ambiguity_reliability_cnn.png")
     print(f"wrote {out / 'ambiguity.md'}")
+
+
+def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) -> dict:
+    """The model with the polar CNN stacked on the hand features (``cfg`` + ``cnn=PolarCNNConfig()``),
+    fitted on ``model``'s training crops when it was trained in this run (else loaded from the cache
+    or trained), cached, and scored on the same held-out views."""
+    from policies.assessors.embedded import EmbeddedAssessor, cache_path, fit_from_crops
+    from policies.assessors.polar_cnn import PolarCNNConfig
+
+    ccfg = dataclasses.replace(cfg, cnn=PolarCNNConfig())
+    td = getattr(model, "training_data", None)
+    t0 = time.perf_counter()
+    if td is not None:
+        m = fit_from_crops(td.crops, td.entropies, ccfg, seed=ccfg.seed)
+        m.save(cache_path(part, ccfg, est))
+    else:
+        m = EmbeddedAssessor.for_part(part, est, ccfg)
+    fit_s = time.perf_counter() - t0 if td is not None else float("nan")
+    p = np.asarray(m.assess(crops), float)
+    lat = []
+    for r in range(30):
+        m.assess(crops[np.random.default_rng(r).integers(0, len(crops), 12)])
+        lat.append(m.last_latency_s)
+    nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
+    ci_e, ci_w = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
+    return {"model": m, "p": p, "auroc_ent": auroc(p[y], p[~y]), "auroc_wrong": auroc(p[wrong], p[~wrong]),
+            "ci_ent": f"{ci_e[0]:.2f}-{ci_e[1]:.2f}", "ci_wrong": f"{ci_w[0]:.2f}-{ci_w[1]:.2f}",
+            "auroc_ent_avg": nc["auroc_ent_avg"], "auroc_wrong_rate": nc["auroc_wrong_rate"],
+            "ece": reliability(p, y.astype(float))[0], "ms_call": 1e3 * float(np.median(lat[2:])), "fit_s": fit_s,
+            "cnn_weight": m.cnn_weight}
 
 
 def _latency_table(objects: list[str], cfg, args: argparse.Namespace, out: pathlib.Path) -> None:

@@ -40,6 +40,14 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
    on out-of-fold decision values (``calib_folds``-fold, grouped by view so augmented
    copies never straddle folds) so that ``tau = 0.5`` is a meaningful threshold.
 
+**Optional polar CNN** (``EmbeddedConfig(cnn=PolarCNNConfig())``, :mod:`~policies.assessors.polar_cnn`):
+a small CNN on the crop in polar coordinates about its centre (exactly invariant to quarter turns,
+trained from scratch in ~20 s) learns from the same labelled crops of folds 1.. of the
+calibration split, and one logistic fit on fold 0 of the two models' out-of-sample decisions
+stacks and calibrates them (``p = sigmoid(a z_hand + c z_cnn + b)``, replacing Platt scaling).
+Off by default: it raises held-out AUROC by ~0.02-0.03 on the flange and bolt plate but costs
+~3-5 ms more per call, over the 10 ms target on these two cores (``benchmarks/results/ambiguity.md``).
+
 The model (weights, feature scaler, Platt coefficients) is cached as
 ``$ACTIVEPOSE_CACHE_DIR/assessor/<part hash>-<config hash>.npz`` (default
 ``~/.cache/activepose_gym``) and reused; a changed part or config is a cache miss.
@@ -65,7 +73,11 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-CACHE_VERSION = 4  # 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
+from .polar_cnn import PolarCNN, PolarCNNConfig, train_polar_cnn
+
+# 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
+# (a model with the optional polar CNN is saved in the same format, with its weights added)
+CACHE_VERSION = 4
 #: = activepose_envs.perception.crops.CROP_SIZE, object_crop's size (not imported here: importing
 #: activepose_envs.perception loads the estimator and MuJoCo, which this module only needs to train)
 CROP_SIZE = 224
@@ -99,6 +111,10 @@ class EmbeddedConfig:
         l2_grid: candidate L2 strengths (on standardised features).
         calib_folds: folds for the out-of-fold decisions used to choose L2 and fit Platt scaling.
         standoff_m / elevation_deg: the ViewSampler ranges of the training views.
+        cnn: also train the polar CNN (:mod:`~policies.assessors.polar_cnn`) on the same labelled
+            crops and stack it with the hand-feature model (``PolarCNNConfig()``); ``None``
+            (default): the hand-feature model alone.  Stacked, held-out AUROC rises by ~0.02-0.03
+            and training by ~20 s, at ~+3-5 ms per call (``benchmarks/results/ambiguity.md``).
         label_workers: processes that render and label the training views
             (:func:`~policies.assessors.labelling.label_training_views`; ``None``:
             ``$ACTIVEPOSE_LABEL_WORKERS`` or the machine's cores, at most 8).  Every count gives
@@ -120,6 +136,7 @@ class EmbeddedConfig:
     calib_folds: int = 4
     standoff_m: tuple[float, float] = (0.3, 0.5)
     elevation_deg: tuple[float, float] = (10.0, 85.0)
+    cnn: PolarCNNConfig | None = None
     label_workers: int | None = None
 
     def __post_init__(self) -> None:
@@ -139,6 +156,8 @@ class EmbeddedConfig:
         """Content key of the settings that change the model (``label_workers`` does not)."""
         d = dataclasses.asdict(self)
         d.pop("label_workers")
+        if d["cnn"] is None:
+            d.pop("cnn")  # the hand-feature model keeps the key it had before the CNN option existed
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -374,7 +393,12 @@ def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDA
     magnitude sampled on 24 radii x 64 angles, |FFT| along the angle (harmonics 0-5),
     radii pooled to 8 -- invariant to an in-plane rotation about the crop centre.
     """
-    arr = np.ascontiguousarray(_validate(crops))
+    return _features_and_gray(np.ascontiguousarray(_validate(crops)))[0]
+
+
+def _features_and_gray(arr: NDArray[np.uint8]) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """:func:`crop_features` of validated crops, and their 112x112 grayscale (2x2 mean of R, G, B
+    in [0, 1]: the polar CNN's input)."""
     M = arr.shape[0]
     g, mag2d, hist, lbp = _compiled_passes(arr)
     R1 = _RINGS + 1
@@ -397,7 +421,7 @@ def crop_features(crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDA
         F = F.reshape(M, _POLAR_RB, _POLAR_R // _POLAR_RB, _POLAR_H).mean(axis=2)
         pf.append(np.log1p(10 * F).reshape(M, -1))
     lbp = (lbp / _GEO["ring_px"][None, None, :, None]).reshape(M, -1)
-    return np.concatenate([polar, fmag, inten, *edges, stats, *pf, lbp], axis=1)
+    return np.concatenate([polar, fmag, inten, *edges, stats, *pf, lbp], axis=1), g
 
 
 # ----------------------------------------------------------------------------- logistic model
@@ -484,7 +508,9 @@ class EmbeddedAssessor:
 
     def __init__(self, mean: NDArray, scale: NDArray, coef: NDArray, platt: tuple[float, float],
                  config: EmbeddedConfig = EmbeddedConfig(), info: dict | None = None, constant: float | None = None,
-                 columns: NDArray | None = None):
+                 columns: NDArray | None = None, cnn: PolarCNN | None = None, cnn_weight: float = 0.0):
+        self.cnn = cnn
+        self.cnn_weight = float(cnn_weight)
         self.columns = None if columns is None else np.asarray(columns, dtype=np.int64)
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)
@@ -500,7 +526,10 @@ class EmbeddedAssessor:
 
     # -- inference
     def decision(self, crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDArray[np.float64]:
-        X = crop_features(crops)
+        """The hand-feature model's logit per crop (uncalibrated; :meth:`assess` combines it with the CNN's)."""
+        return self._hand_decision(crop_features(crops))
+
+    def _hand_decision(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.columns is not None:
             X = X[:, self.columns]
         X = (X - self.mean) / self.scale
@@ -516,7 +545,11 @@ class EmbeddedAssessor:
             out = np.zeros(0)
         else:
             a, b = self.platt
-            out = np.clip(_sigmoid(a * self.decision(arr) + b), 0.0, 1.0)
+            X, gray = _features_and_gray(np.ascontiguousarray(arr))
+            z = a * self._hand_decision(X) + b
+            if self.cnn is not None:
+                z = z + self.cnn_weight * self.cnn.decision_from_gray(gray)
+            out = np.clip(_sigmoid(z), 0.0, 1.0)
         self.last_latency_s = time.perf_counter() - t0
         return out
 
@@ -528,7 +561,10 @@ class EmbeddedAssessor:
             np.savez(f, mean=self.mean, scale=self.scale, coef=self.coef, platt=np.array(self.platt),
                      constant=np.array(np.nan if self.constant is None else self.constant),
                      columns=np.array([-1] if self.columns is None else self.columns),
-                     info=np.array(json.dumps(self.info, default=str)), version=np.array(CACHE_VERSION))
+                     info=np.array(json.dumps(self.info, default=str)), version=np.array(CACHE_VERSION),
+                     cnn_weight=np.array(self.cnn_weight),
+                     cnn_config=np.array(json.dumps(None if self.cnn is None else dataclasses.asdict(self.cnn.config))),
+                     **({} if self.cnn is None else {f"cnn/{k}": v for k, v in self.cnn.state_arrays().items()}))
         os.replace(tmp, path)
 
     @classmethod
@@ -538,9 +574,16 @@ class EmbeddedAssessor:
             if int(z["version"]) != CACHE_VERSION:
                 return None
             c = float(z["constant"])
+            cnn_cfg = json.loads(str(z["cnn_config"])) if "cnn_config" in z.files else None
+            cnn = None
+            if cnn_cfg is not None:
+                cnn_cfg["channels"] = tuple(cnn_cfg["channels"])
+                cnn = PolarCNN.from_arrays(PolarCNNConfig(**cnn_cfg),
+                                           {k[4:]: z[k] for k in z.files if k.startswith("cnn/")})
             m = cls(z["mean"], z["scale"], z["coef"], tuple(z["platt"]), config, json.loads(str(z["info"])),
-                    None if np.isnan(c) else c, None if int(z["columns"][0]) < 0 else z["columns"])
-        except (OSError, KeyError, ValueError):
+                    None if np.isnan(c) else c, None if int(z["columns"][0]) < 0 else z["columns"],
+                    cnn, float(z["cnn_weight"]) if cnn is not None else 0.0)
+        except (OSError, KeyError, ValueError, TypeError):
             return None  # damaged entry: retrain
         m.from_cache = True
         m.cache_path = path
@@ -680,14 +723,32 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
             p = np.clip(_sigmoid(a * z + b), 1e-6, 1 - 1e-6)
             ll = -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
             if best is None or ll < best[0]:
-                best = (ll, fs, l2, a, b)
-    ll, fs, l2, a, b = best
+                best = (ll, fs, l2, a, b, z)
+    ll, fs, l2, a, b, z = best
     cols = _columns(fs)
     X = X_all[:, cols]
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
     coef = _fit_logreg((X - mean) / scale, t, l2, _balanced_weights(y))
     info.update(feature_set=fs, l2=l2, oof_logloss=float(ll), platt=[a, b])
-    return EmbeddedAssessor(mean, scale, coef, (a, b), config, info, columns=cols)
+    cnn, cnn_weight = None, 0.0
+    if config.cnn is not None:
+        # The CNN learns from the views of folds 1.. and is stacked with the hand model on fold 0:
+        # both models' decisions there are out-of-sample (the hand model's fold-0 decision came from
+        # its model fitted on the same folds 1..), so one logistic fit of the label on the two
+        # decisions calibrates the sum (it replaces the hand model's Platt scaling).
+        t_cnn = time.perf_counter()
+        held = fold == 0
+        cnn = train_polar_cnn(crops[~held], t0[~held], config.cnn, seed=seed)
+        zc = cnn.decision(crops[held])
+        zh = z[:n][held]  # the original crops' out-of-fold decisions (augmented copies follow them)
+        yh = y0[held]
+        n_pos, n_neg = yh.sum(), (1 - yh).sum()
+        tt = np.where(yh > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
+        ah, ac, b = _fit_logreg(np.column_stack([zh, zc]), tt, 1.0)
+        a, b, cnn_weight = float(ah), float(b), float(ac)
+        info.update(platt=[a, b], cnn_weight=cnn_weight, cnn_fit_s=time.perf_counter() - t_cnn,
+                    cnn_train_crops=int((~held).sum()), stack_crops=int(held.sum()))
+    return EmbeddedAssessor(mean, scale, coef, (a, b), config, info, columns=cols, cnn=cnn, cnn_weight=cnn_weight)
 
 
 def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -> EmbeddedAssessor:
