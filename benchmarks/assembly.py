@@ -32,6 +32,7 @@ DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
           "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)",
           "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15 (NBV + diffusion tracker; ablation)",
+          "activepose_cnn": "ActivePose, assessor + polar CNN (NBV + diffusion tracker; ablation)",
           "oracle+pose_servo": "Reference: true pose handed over + Pose-Servo (privileged)"}
 CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out of view", "timeout")
 

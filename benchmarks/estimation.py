@@ -11,7 +11,8 @@ same first view, same depth noise, same candidate sampler seed). SR = the final 
 moves per trial. ``--ablations`` adds Table III's rows: lambda in {0.3, 0.9} (0 and 1 are
 Assessor-NBV and Entropy-NBV), and the embedded assessor trained on the 2+2 canonical
 exemplars only or on 2+2 random ones (with ``--assessor vlm``: the text-only prompt and
-random exemplars). ``--timing N`` measures Table IV on N ambiguous views per object in this
+random exemplars), ActivePose stopping only when also H < 0.15, and ActivePose with the embedded
+assessor's optional polar CNN stacked on its features (``activepose_cnn``). ``--timing N`` measures Table IV on N ambiguous views per object in this
 process (no caching).
 
 Methods that see the same image compute the same estimate; a per-trial memo of the
@@ -33,12 +34,14 @@ from typing import Any
 
 import numpy as np
 
+from policies.assessors.polar_cnn import PolarCNNConfig
+
 from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # our variant, shown in Table I too
 ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
-                      "activepose_stopH"]
+                      "activepose_stopH", "activepose_cnn"]
 ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
                  "activepose_stopH"]
 LABELS = {
@@ -50,13 +53,16 @@ LABELS = {
     "activepose_text_only": "ActivePose, VLM text-only prompt",
     "activepose_random_exemplars": "ActivePose, VLM random exemplars",
     "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15",
+    "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
 }
 DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
 UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
 
 
-#: Ablations that are ActivePose with another assessor: method -> embedded exemplars / VLM prompt.
-EMBEDDED_VARIANTS = {"activepose_ex_canonical": "canonical", "activepose_ex_random": "random"}
+#: Ablations that are ActivePose with another assessor: method -> EmbeddedConfig fields / VLM prompt.
+EMBEDDED_VARIANTS: dict[str, dict[str, Any]] = {
+    "activepose_ex_canonical": {"exemplars": "canonical"}, "activepose_ex_random": {"exemplars": "random"},
+    "activepose_cnn": {"cnn": PolarCNNConfig()}}
 VLM_VARIANTS = {"activepose_text_only": "text_only", "activepose_random_exemplars": "random_exemplars"}
 ASSESSOR_VARIANTS = {**EMBEDDED_VARIANTS, **VLM_VARIANTS}
 
@@ -124,8 +130,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
     from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
 
     if kind == "embedded":
-        ex = EMBEDDED_VARIANTS.get(method, "all")
-        return EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(exemplars=ex))
+        return EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(**EMBEDDED_VARIANTS.get(method, {})))
     if kind == "vlm":
         from activepose_envs.perception.canonical import canonical_views
         from policies.assessors.base import Exemplars

@@ -11,11 +11,15 @@ random_nbv+pose_servo      Random-NBV              wrist camera, Pose-Servo
 activepose                 ActivePose (Alg. 1)     wrist camera, diffusion tracker
 activepose_stopH           ActivePose, stop also   wrist camera, diffusion tracker
                            needs H < 0.15
+activepose_cnn             ActivePose, assessor    wrist camera, diffusion tracker
+                           + polar CNN
 =========================  ======================  ==============================
 
-``activepose_stopH`` is an ablation, not one of the paper's methods: Alg. 1 with
-``ActivePoseConfig(stop_entropy=0.15)`` (stop only when ``p_amb < tau`` *and* the estimate's
-normalised entropy is below 0.15), the best row of the estimation benchmark's Table I.
+``activepose_stopH`` and ``activepose_cnn`` are ablations, not the paper's methods:
+``activepose_stopH`` is Alg. 1 with ``ActivePoseConfig(stop_entropy=0.15)`` (stop only when
+``p_amb < tau`` *and* the estimate's normalised entropy is below 0.15), the best row of the
+estimation benchmark's Table I; ``activepose_cnn`` is Alg. 1 with the embedded assessor's
+optional polar CNN stacked on its features (``EmbeddedConfig(cnn=PolarCNNConfig())``).
 
 The estimation agents are :mod:`policies.estimation`'s (they drive phase 1 through
 :class:`~activepose_envs.envs.peg_in_hole.EstimationPhase`, unchanged). Without that
@@ -56,6 +60,7 @@ METHODS: dict[str, AssemblyMethod] = {m.name: m for m in (
     AssemblyMethod("random_nbv+pose_servo", "random_nbv", "pose_servo"),
     AssemblyMethod("activepose", "activepose", "diffusion"),
     AssemblyMethod("activepose_stopH", "activepose_stopH", "diffusion"),  # ablation (module docstring)
+    AssemblyMethod("activepose_cnn", "activepose_cnn", "diffusion"),  # ablation (module docstring)
     # Reference, not a method: the true pose handed over (privileged), i.e. what grasp, carry
     # and insertion achieve on their own.
     AssemblyMethod("oracle+pose_servo", "oracle", "pose_servo"),
@@ -107,6 +112,14 @@ def make_estimation_agent(kind: str, part, workcell_config=None):
         if kind != "fixed_view":
             raise RuntimeError(f"estimation method {kind!r} needs policies.estimation (the NBV agent)") from None
         return EstimateOnce(part)
+    if kind == "activepose_cnn":
+        from activepose_envs.perception import RenderCompareEstimator
+        from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
+        from policies.assessors.polar_cnn import PolarCNNConfig
+
+        estimator = RenderCompareEstimator(part)
+        assessor = EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(cnn=PolarCNNConfig()))
+        return make_agent("activepose", part, assessor=assessor, estimator=estimator, workcell_config=workcell_config)
     return make_agent(kind, part, workcell_config=workcell_config)
 
 
