@@ -2,7 +2,8 @@
 
 from .base import AmbiguityAssessor, Exemplars
 from .embedded import EmbeddedAssessor, EmbeddedConfig
+from .polar_cnn import PolarCNNConfig
 from .vlm import PromptVariant, VLMAssessor, VLMConfig, VLMError
 
-__all__ = ["AmbiguityAssessor", "Exemplars", "EmbeddedAssessor", "EmbeddedConfig", "VLMAssessor", "VLMConfig",
-           "VLMError", "PromptVariant"]
+__all__ = ["AmbiguityAssessor", "Exemplars", "EmbeddedAssessor", "EmbeddedConfig", "PolarCNNConfig", "VLMAssessor",
+           "VLMConfig", "VLMError", "PromptVariant"]
