@@ -45,8 +45,10 @@ a small CNN on the crop in polar coordinates about its centre (exactly invariant
 trained from scratch in ~20 s) learns from the same labelled crops of folds 1.. of the
 calibration split, and one logistic fit on fold 0 of the two models' out-of-sample decisions
 stacks and calibrates them (``p = sigmoid(a z_hand + c z_cnn + b)``, replacing Platt scaling).
-Off by default: it raises held-out AUROC by ~0.02-0.03 on the flange and bolt plate but costs
-~3-5 ms more per call, over the 10 ms target on these two cores (``benchmarks/results/ambiguity.md``).
+Off by default: it raises held-out AUROC by 0.01-0.03 for every benchmarked part, but costs
+12.8-18.2 ms per M = 12 call on these two cores (the default: 5.6-7.8 ms; target 10 ms) and did
+not raise the estimation benchmark's success rate (``activepose_cnn`` in
+``benchmarks/results/estimation.md``: 79.2 / 55.0 % vs 84.2 / 55.8 %; ``ambiguity.md``).
 
 The model (weights, feature scaler, Platt coefficients) is cached as
 ``$ACTIVEPOSE_CACHE_DIR/assessor/<part hash>-<config hash>.npz`` (default
@@ -113,8 +115,9 @@ class EmbeddedConfig:
         standoff_m / elevation_deg: the ViewSampler ranges of the training views.
         cnn: also train the polar CNN (:mod:`~policies.assessors.polar_cnn`) on the same labelled
             crops and stack it with the hand-feature model (``PolarCNNConfig()``); ``None``
-            (default): the hand-feature model alone.  Stacked, held-out AUROC rises by ~0.02-0.03
-            and training by ~20 s, at ~+3-5 ms per call (``benchmarks/results/ambiguity.md``).
+            (default): the hand-feature model alone; ignored by the 2+2 exemplar ablations.
+            Stacked, held-out AUROC rises by 0.01-0.03 and training by 15-22 s, at 12.8-18.2 ms
+            per call instead of 5.6-7.8 (module docstring).
         label_workers: processes that render and label the training views
             (:func:`~policies.assessors.labelling.label_training_views`; ``None``:
             ``$ACTIVEPOSE_LABEL_WORKERS`` or the machine's cores, at most 8).  Every count gives
@@ -473,11 +476,15 @@ def _balanced_weights(y: NDArray) -> NDArray:
     return np.where(y > 0.5, 0.5 / pos, 0.5 / neg) * len(y)
 
 
+def _platt_targets(y: NDArray) -> NDArray:
+    """Platt's smoothed targets for hard labels ``y`` (keeps a separable calibration set finite)."""
+    n_pos, n_neg = y.sum(), (1 - y).sum()
+    return np.where(y > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
+
+
 def _platt(z: NDArray, y: NDArray) -> tuple[float, float]:
     """Platt scaling p = sigmoid(a z + b) with Platt's smoothed targets (a 2-parameter logistic fit)."""
-    n_pos, n_neg = y.sum(), (1 - y).sum()
-    t = np.where(y > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
-    ab = _fit_logreg(np.asarray(z, dtype=float)[:, None], t, 0.0)
+    ab = _fit_logreg(np.asarray(z, dtype=float)[:, None], _platt_targets(y), 0.0)
     return float(ab[0]), float(ab[1])
 
 
@@ -741,10 +748,7 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
         cnn = train_polar_cnn(crops[~held], t0[~held], config.cnn, seed=seed)
         zc = cnn.decision(crops[held])
         zh = z[:n][held]  # the original crops' out-of-fold decisions (augmented copies follow them)
-        yh = y0[held]
-        n_pos, n_neg = yh.sum(), (1 - yh).sum()
-        tt = np.where(yh > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
-        ah, ac, b = _fit_logreg(np.column_stack([zh, zc]), tt, 1.0)
+        ah, ac, b = _fit_logreg(np.column_stack([zh, zc]), _platt_targets(y0[held]), 1.0)
         a, b, cnn_weight = float(ah), float(b), float(ac)
         info.update(platt=[a, b], cnn_weight=cnn_weight, cnn_fit_s=time.perf_counter() - t_cnn,
                     cnn_train_crops=int((~held).sum()), stack_crops=int(held.sum()))
