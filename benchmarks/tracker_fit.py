@@ -11,7 +11,10 @@ recorded episode (a LeRobotDataset of ``policies.teleop.record``), the tracker d
 ``K`` future flange poses from the *recorded* ``H``-frame history, and they are compared with the
 recorded actions ``a[t .. t+K-1]`` (the expert's targets; ``a[t]`` is the target reached at
 ``t+1``). Reported: median and 90th-percentile position error (mm) and rotation error (deg) at
-the first and the last predicted pose, next to how far the expert moves over the horizon.
+the first and the last predicted pose, next to how far the expert moves over the horizon; and
+per task (scenario) how far the model's last pose moves the flange against the expert's target
+and its *gain*, the model's displacement projected on the expert's over the expert's length (1:
+as far in the same direction; a conditional-mean predictor of an unpredictable target shrinks it).
 Use episodes the checkpoint was not trained on (seeds outside its demonstrations') for a
 held-out number, and its own demonstrations for the training fit.
 
@@ -43,7 +46,8 @@ def _load(repo_id: str, root: pathlib.Path) -> dict[str, np.ndarray]:
     return {"fps": float(ds.meta.fps), "state": np.asarray(hf["observation.state"], dtype=np.float64),
             "env": np.asarray(hf["observation.environment_state"], dtype=np.float64),
             "action": np.asarray(hf["action"], dtype=np.float64),
-            "episode": np.asarray(hf["episode_index"])}
+            "episode": np.asarray(hf["episode_index"]), "task_index": np.asarray(hf["task_index"]),
+            "tasks": {int(i): str(t) for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}}
 
 
 def _window_rows(episode: np.ndarray, H: int, K: int, every: int, episodes=None, stride: int = 1):
@@ -84,16 +88,26 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
             T = vec9_to_pose(ac[targets])
             dp = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3
             dr = np.degrees([np.linalg.norm(rotation_log(a[:3, :3].T @ b[:3, :3])) for a, b in zip(P, T)])
-            move = np.linalg.norm(T[-1, :3, 3] - vec9_to_pose(st[t])[:3, 3]) * 1e3
-            rows.append((dp[0], dp[-1], dr[0], dr[-1], move))
+            cur = vec9_to_pose(st[t])[:3, 3]
+            de, dm = T[-1, :3, 3] - cur, P[-1, :3, 3] - cur
+            gain = float(dm @ de / max(float(de @ de), 1e-12))
+            rows.append((dp[0], dp[-1], dr[0], dr[-1], np.linalg.norm(de) * 1e3, np.linalg.norm(dm) * 1e3, gain,
+                         d["task_index"][t]))
     if not rows:
         raise ValueError(f"{root}: no (selected) episode is longer than H + K - 1 = {H + K - 1} frames")
     r = np.asarray(rows)
     med, p90 = np.median(r, axis=0), np.percentile(r, 90, axis=0)
+    by_task = {}
+    for ti in np.unique(r[:, 7]).astype(int):
+        q = r[r[:, 7] == ti]
+        by_task[d["tasks"].get(ti, str(ti))] = {"windows": len(q), "expert_motion_mm": float(np.median(q[:, 4])),
+                                                "model_motion_mm": float(np.median(q[:, 5])),
+                                                "gain": float(np.median(q[:, 6])), "pos_last_mm": float(np.median(q[:, 1]))}
     return {"checkpoint": checkpoint, "digest": checkpoint_digest(checkpoint), "windows": len(r),
             "episodes": len(chosen), "pos_first_mm": med[0], "pos_last_mm": med[1],
             "pos_last_p90_mm": p90[1], "rot_first_deg": med[2], "rot_last_deg": med[3],
-            "rot_last_p90_deg": p90[3], "expert_motion_mm": med[4], "seconds": time.perf_counter() - t0}
+            "rot_last_p90_deg": p90[3], "expert_motion_mm": med[4], "model_motion_mm": med[5], "gain": med[6],
+            "by_task": by_task, "seconds": time.perf_counter() - t0}
 
 
 def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,6 +202,16 @@ def main(argv: list[str] | None = None) -> int:
             r = pr[name]
             lines.append(f"| {label} | - | - | {pr['windows']} | {r['pos_first_mm']:.1f} | {r['pos_last_mm']:.1f} "
                          f"| {r['pos_last_p90_mm']:.1f} | - | - | - | - |")
+    if results:
+        lines += ["", "Flange displacement over the horizon per task (the model's last predicted pose vs the "
+                  "expert's target a[t+K-1], both from the flange at t; gain = the model's displacement projected "
+                  "on the expert's, / the expert's: 1 = as far in the same direction, medians):", "",
+                  "| checkpoint | task | windows | expert (mm) | model (mm) | gain | pos err t+K (mm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in results:
+            for task, b in r["by_task"].items():
+                lines.append(f"| {r['digest']} | {task} | {b['windows']} | {b['expert_motion_mm']:.1f} "
+                             f"| {b['model_motion_mm']:.1f} | {b['gain']:.2f} | {b['pos_last_mm']:.1f} |")
     table = "\n".join(lines)
     print(table)
     if args.out is not None:

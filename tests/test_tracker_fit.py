@@ -54,6 +54,11 @@ def test_fit_compares_the_predicted_horizon_with_the_recorded_targets(tmp_path):
     for k in ("pos_first_mm", "pos_last_mm", "rot_first_deg", "rot_last_deg"):
         assert np.isfinite(res[k]) and res[k] >= 0
     assert res["pos_last_p90_mm"] >= res["pos_last_mm"]
+    # per task: the one recorded task, the same windows and expert motion
+    assert list(res["by_task"]) == [TASKS["linear"]]
+    b = res["by_task"][TASKS["linear"]]
+    assert b["windows"] == res["windows"] and b["expert_motion_mm"] == pytest.approx(res["expert_motion_mm"])
+    assert np.isfinite(b["gain"]) and b["model_motion_mm"] >= 0
     with pytest.raises(ValueError, match="is longer than"):
         tracker_fit.fit_errors(str(DEFAULT_CHECKPOINT), "local/d", root, episodes=0)
     with pytest.raises(SystemExit):  # not a dataset: an argparse error naming it
