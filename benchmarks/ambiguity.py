@@ -347,12 +347,7 @@ def main(argv: list[str] | None = None) -> None:
         Hr, Wr, Hc, Wc = noise_redraws(part, est, views, args.noise_draws, 3000 + args.seed + i)
         nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
         ci_ent, ci_wrong = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
-        lat = []
-        for r in range(30):
-            b = crops[np.arange(12) % len(crops) if r == 0 else np.random.default_rng(r).integers(0, len(crops), 12)]
-            model.assess(b)
-            lat.append(getattr(model, "last_latency_s", np.nan))
-        lat_ms = 1e3 * float(np.median(lat[2:]))
+        lat_ms = call_latency_ms(model, crops)
         stacked = None
         if args.assessor == "embedded" and not args.no_cnn:
             stacked = _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc)
@@ -451,6 +446,17 @@ def main(argv: list[str] | None = None) -> None:
     print(f"wrote {out / 'ambiguity.md'}")
 
 
+def call_latency_ms(model, crops: np.ndarray) -> float:
+    """Median wall-clock ms of ``model.assess`` on 30 batches of 12 of ``crops`` (the first two,
+    warm-up, dropped), from the model's own ``last_latency_s``."""
+    lat = []
+    for r in range(30):
+        b = crops[np.arange(12) % len(crops) if r == 0 else np.random.default_rng(r).integers(0, len(crops), 12)]
+        model.assess(b)
+        lat.append(getattr(model, "last_latency_s", np.nan))
+    return 1e3 * float(np.median(lat[2:]))
+
+
 def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) -> dict:
     """The model with the polar CNN stacked on the hand features (``cfg`` + ``cnn=PolarCNNConfig()``),
     fitted on ``model``'s training crops when it was trained in this run (else loaded from the cache
@@ -468,16 +474,12 @@ def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) 
         m = EmbeddedAssessor.for_part(part, est, ccfg)
     fit_s = time.perf_counter() - t0 if td is not None else float("nan")
     p = np.asarray(m.assess(crops), float)
-    lat = []
-    for r in range(30):
-        m.assess(crops[np.random.default_rng(r).integers(0, len(crops), 12)])
-        lat.append(m.last_latency_s)
     nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
     ci_e, ci_w = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
     return {"model": m, "p": p, "auroc_ent": auroc(p[y], p[~y]), "auroc_wrong": auroc(p[wrong], p[~wrong]),
             "ci_ent": f"{ci_e[0]:.2f}-{ci_e[1]:.2f}", "ci_wrong": f"{ci_w[0]:.2f}-{ci_w[1]:.2f}",
             "auroc_ent_avg": nc["auroc_ent_avg"], "auroc_wrong_rate": nc["auroc_wrong_rate"],
-            "ece": reliability(p, y.astype(float))[0], "ms_call": 1e3 * float(np.median(lat[2:])), "fit_s": fit_s,
+            "ece": reliability(p, y.astype(float))[0], "ms_call": call_latency_ms(m, crops), "fit_s": fit_s,
             "cnn_weight": m.cnn_weight}
 
 
