@@ -1,17 +1,20 @@
 """Active pose tracking in simulation: the paper's Table II layout.
 
-    python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion] [--scenarios linear,circular,occlusion,random]
+    python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion,diffusion_paper] [--scenarios linear,circular,occlusion,random]
         [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR]
         [--checkpoint checkpoints/diffusion_tracker/pretrained_model] [--tracker-samples 2] [--inference-steps 8]
-        [--combine mean|medoid] [--execute tail|prefix] [--executed-tail 5] [--replan-every K]
+        [--combine mean|medoid] [--execute prefix|tail] [--executed-tail 5] [--replan-every 2]
 
 Methods: ``pose_servo``, ``world_camera`` (the classical baselines), ``diffusion`` (ours: the
-shipped lerobot-train checkpoint executed in the paper's receding-horizon loop, last k_h = 5
-of K = 10 poses, :class:`policies.tracking.diffusion.DiffusionTracker`, by default two
-horizons of 8 DDIM steps averaged per call; ``--tracker-samples 1 --inference-steps 0`` is the
-paper's single 10-step sample) and ``expert`` (the privileged scripted teleoperator that recorded
-the demonstrations). With ``diffusion`` the run also measures the policy's inference latency per
-call (2 torch threads, after the trials) and draws the training curve of the checkpoint's ``train.log``.
+shipped lerobot-train checkpoint executed by :class:`policies.tracking.diffusion.DiffusionTracker`
+with its defaults -- two horizons of 8 DDIM steps averaged per call, the first predicted poses
+executed, replanned every 2 control steps -- or the execution the flags give),
+``diffusion_paper`` (the same checkpoint in the paper's Alg. 2 exactly,
+``DiffusionTrackerConfig.paper()``: one 10-step sample, the path through the last k_h = 5 of K = 10
+poses, replanned after k_h steps) and ``expert`` (the privileged scripted teleoperator that
+recorded the demonstrations). With a diffusion method the run also measures the policy's
+inference latency per call (2 torch threads, after the trials) and draws the training curve of
+the checkpoint's ``train.log``.
 
 SR = share of episodes with all N = 200 steps free of pose-loss (the tracker invalid for
 more than 10 consecutive frames, or the part outside the camera's field of view). Trials
@@ -38,7 +41,8 @@ from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS as SCENARIO_IDS
 METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "expert": "Expert (privileged)",
-                 "diffusion": "Ours (diffusion)"}
+                 "diffusion": "Ours (diffusion)", "diffusion_paper": "Ours, the paper's Alg. 2 execution"}
+DIFFUSION_METHODS = ("diffusion", "diffusion_paper")
 
 _ENVS: dict = {}
 _TRACKERS: dict = {}
@@ -57,7 +61,7 @@ def make_policy(method: str, env, job: dict | None = None):
 
         return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
                                                 alternatives=job.get("expert_alternatives", "random")))
-    if method == "diffusion":
+    if method in DIFFUSION_METHODS:
         import torch
 
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT, DiffusionTracker, DiffusionTrackerConfig
@@ -78,6 +82,24 @@ def make_policy(method: str, env, job: dict | None = None):
         tracker.seed(job.get("seed", 0))  # paired, reproducible sampling noise per trial
         return tracker
     raise ValueError(f"unknown method {method!r}; choose from {sorted(METHOD_LABELS)}")
+
+
+def tracker_job(cfg) -> dict:
+    """The job fields from which :func:`make_policy` rebuilds ``cfg``'s tracker (a
+    ``DiffusionTrackerConfig``): only its departures from the paper's execution, so a trial of the
+    paper's execution has none."""
+    out: dict = {}
+    if cfg.n_samples != 1:
+        out["tracker_samples"] = cfg.n_samples
+    if cfg.inference_steps is not None:
+        out["inference_steps"] = cfg.inference_steps
+    if cfg.combine != "mean":
+        out["combine"] = cfg.combine
+    if (cfg.execute, cfg.executed_tail) != ("tail", 5):
+        out.update(execute=cfg.execute, executed_tail=cfg.executed_tail)
+    if cfg.replan_every not in (None, cfg.executed_tail):
+        out["replan_every"] = cfg.replan_every
+    return out
 
 
 def run_one(job: dict) -> dict:
@@ -176,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     from policies.tracking.diffusion import DiffusionTrackerConfig  # (no torch import until a tracker loads)
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--methods", default="pose_servo,world_camera,diffusion")
+    ap.add_argument("--methods", default="pose_servo,world_camera,diffusion,diffusion_paper")
     ap.add_argument("--scenarios", default="linear,circular,occlusion,random")
     ap.add_argument("--objects", default="flange,keyed_shaft,bolt_plate,peg")
     ap.add_argument("--trials", type=int, default=20)
@@ -193,11 +215,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--inference-steps", type=int, default=DiffusionTrackerConfig.inference_steps,
                     help=f"DDIM steps per diffusion call (default {DiffusionTrackerConfig.inference_steps}; "
                          "0 = the checkpoint's num_inference_steps, 10, the paper's)")
-    ap.add_argument("--execute", choices=["tail", "prefix"], default="tail",
-                    help="diffusion: execute the last k_h predicted poses (the paper's) or the first k_h")
-    ap.add_argument("--executed-tail", type=int, default=5, help="diffusion: k_h, poses executed per call")
-    ap.add_argument("--replan-every", type=int, default=None,
-                    help="diffusion: control steps executed per call (default k_h, the paper's)")
+    ap.add_argument("--execute", choices=["tail", "prefix"], default=DiffusionTrackerConfig.execute,
+                    help="diffusion: execute the last k_h predicted poses (the paper's) or the first ones "
+                         f"(default {DiffusionTrackerConfig.execute!r})")
+    ap.add_argument("--executed-tail", type=int, default=DiffusionTrackerConfig.executed_tail,
+                    help="diffusion: k_h, poses executed per call")
+    ap.add_argument("--replan-every", type=int, default=DiffusionTrackerConfig.replan_every,
+                    help="diffusion: control steps executed per call (0 = k_h, the paper's; default "
+                         f"{DiffusionTrackerConfig.replan_every})")
     ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
                     help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
     ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
@@ -212,8 +237,8 @@ def main(argv: list[str] | None = None) -> None:
     for s in scenarios:
         if s not in SCENARIO_IDS:
             ap.error(f"unknown scenario {s!r}")
-    ckpt_tag = ""
-    if "diffusion" in methods:
+    ckpt_tag, tracker_cfgs = "", {}
+    if any(m in DIFFUSION_METHODS for m in methods):
         from policies.tracking.diffusion import checkpoint_digest
 
         try:
@@ -226,33 +251,45 @@ def main(argv: list[str] | None = None) -> None:
             ap.error("--inference-steps must be >= 1 (or 0 for the checkpoint's)")
         if args.inference_steps == 0:
             args.inference_steps = None
+        if args.replan_every == 0:
+            args.replan_every = None
         try:  # the tracker's own bounds on k_h (1..K) and replan_every
-            tracker_cfg = DiffusionTrackerConfig(n_samples=args.tracker_samples, combine=args.combine,
-                                                 inference_steps=args.inference_steps, execute=args.execute,
-                                                 executed_tail=args.executed_tail, replan_every=args.replan_every)
+            tracker_cfgs["diffusion"] = DiffusionTrackerConfig(
+                n_samples=args.tracker_samples, combine=args.combine, inference_steps=args.inference_steps,
+                execute=args.execute, executed_tail=args.executed_tail, replan_every=args.replan_every)
         except ValueError as e:
             ap.error(f"--executed-tail / --replan-every: {e}")
-        # every departure from the paper's execution keys its own trials ("|n2|ddim8", ...)
-        ckpt_tag += "".join(f"|{part}" for part in tracker_cfg.trial_tag.split("-") if part)
+        tracker_cfgs["diffusion_paper"] = DiffusionTrackerConfig.paper()
+        if "diffusion_paper" in methods and "diffusion" in methods and \
+                tracker_cfgs["diffusion"].trial_tag == tracker_cfgs["diffusion_paper"].trial_tag:
+            ap.error("with these flags 'diffusion' is the paper's execution: drop 'diffusion_paper' from --methods")
+        tracker_cfg = tracker_cfgs["diffusion"]
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
     expert_tag = "".join(f"|{v}" for v in expert_opts.values())
-    jobs = [
-        {"key": f"{m}|{s}|{o}|{args.seed + i}" + (ckpt_tag if m == "diffusion" else expert_tag if m == "expert" else ""),
-         "method": m, "scenario": s, "object": o, "seed": args.seed + i,
-         **({"checkpoint": args.checkpoint} if m == "diffusion" and args.checkpoint else {}),
-         **({"tracker_samples": args.tracker_samples} if m == "diffusion" and args.tracker_samples != 1 else {}),
-         **({"inference_steps": args.inference_steps} if m == "diffusion" and args.inference_steps is not None else {}),
-         **({"combine": args.combine} if m == "diffusion" and args.combine != "mean" else {}),
-         **({"execute": args.execute, "executed_tail": args.executed_tail}
-            if m == "diffusion" and (args.execute, args.executed_tail) != ("tail", 5) else {}),
-         **({"replan_every": args.replan_every}
-            if m == "diffusion" and args.replan_every not in (None, args.executed_tail) else {}),
-         **(expert_opts if m == "expert" else {})}
-        for m in methods for s in scenarios for o in objects for i in range(args.trials)
-    ]
+    def method_fields(m: str) -> tuple[str, dict]:
+        """A method's trial-key suffix and the job fields that build its policy."""
+        if m == "expert":
+            return expert_tag, expert_opts
+        if m not in DIFFUSION_METHODS:
+            return "", {}
+        cfg = tracker_cfgs[m]  # every departure from the paper's execution keys its own trials
+        tag = ckpt_tag + "".join(f"|{part}" for part in cfg.trial_tag.split("-") if part)
+        return tag, {**({"checkpoint": args.checkpoint} if args.checkpoint else {}), **tracker_job(cfg)}
+
+    jobs = []
+    for m in methods:
+        tag, fields = method_fields(m)
+        # both diffusion methods key their trials "diffusion|...": the paper's execution reads back
+        # the trials run as "diffusion" with the equivalent flags, and vice versa
+        prefix = "diffusion" if m in DIFFUSION_METHODS else m
+        jobs += [{"key": f"{prefix}|{s}|{o}|{args.seed + i}{tag}", "method": m, "scenario": s, "object": o,
+                  "seed": args.seed + i, **fields}
+                 for s in scenarios for o in objects for i in range(args.trials)]
     results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking")
+    method_of = {j["key"]: j["method"] for j in jobs}
+    results = [{**r, "method": method_of[r["key"]]} for r in results]
 
     by = defaultdict(list)
     for r in results:
@@ -283,19 +320,28 @@ def main(argv: list[str] | None = None) -> None:
     steps = [r["env_steps_per_s"] for r in results if r["method"] != "expert"]
     speed = f"median {np.median(steps):.0f} steps/s" if steps else "not measured (expert only)"
     extra = ""
-    if "diffusion" in methods:
+    diffusion_methods = [m for m in methods if m in DIFFUSION_METHODS]
+    if diffusion_methods:
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT
 
         ckpt = pathlib.Path(args.checkpoint or DEFAULT_CHECKPOINT)
-        per_call = [r["policy_ms_per_call"] for r in results if r["method"] == "diffusion" and "policy_ms_per_call" in r]
-        lat = measure_latency(str(ckpt), tracker_cfg)
-        n_h = ("one horizon" if args.tracker_samples == 1 else
-               f"{args.tracker_samples} horizons, {'the medoid' if args.combine == 'medoid' else 'averaged'}")
-        extra += (f"- diffusion tracker: checkpoint `{ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt}`; "
-                  f"inference latency per call (DDIM, {args.inference_steps or 10} steps, {n_h}): median {lat['median_ms']:.1f} ms, "
-                  f"p90 {lat['p90_ms']:.1f} ms over {lat['calls']} calls with {lat['threads']} torch threads "
-                  f"(dedicated run after the trials); inside the trials (1 thread per worker, {args.workers} workers) "
-                  f"median {np.median(per_call):.1f} ms per call, one call per {args.replan_every or args.executed_tail} steps\n")
+        shown = ckpt.relative_to(pathlib.Path.cwd()) if ckpt.is_relative_to(pathlib.Path.cwd()) else ckpt
+        extra += f"- diffusion tracker: checkpoint `{shown}`\n"
+        for m in diffusion_methods:
+            cfg = tracker_cfgs[m]
+            per_call = [r["policy_ms_per_call"] for r in results if r["method"] == m and "policy_ms_per_call" in r]
+            lat = measure_latency(str(ckpt), cfg)
+            n_h = ("one horizon" if cfg.n_samples == 1 else
+                   f"{cfg.n_samples} horizons, {'the medoid' if cfg.combine == 'medoid' else 'averaged'}")
+            n_run = cfg.replan_every or cfg.executed_tail
+            run = (f"{n_run} steps of the path through the last {cfg.executed_tail} poses executed per call"
+                   if cfg.execute == "tail" else f"the first {n_run} predicted poses executed per call")
+            extra += (f"  - {METHOD_LABELS[m]} (`{cfg.trial_tag or 'paper'}`): DDIM {cfg.inference_steps or 10} steps, "
+                      f"{n_h}, {run}; latency per call median {lat['median_ms']:.1f} ms, p90 {lat['p90_ms']:.1f} ms "
+                      f"over {lat['calls']} calls with {lat['threads']} torch threads (dedicated run after the trials); "
+                      f"inside the trials (1 thread per worker, {args.workers} workers) median "
+                      f"{np.median(per_call) if per_call else float('nan'):.1f} ms per call, one call per "
+                      f"{cfg.replan_every or cfg.executed_tail} steps\n")
         log = ckpt.parent / "train.log"
         if log.is_file():
             png = args.out / "tracking_training_curve.png"

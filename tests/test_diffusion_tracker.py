@@ -117,7 +117,7 @@ def test_lerobot_train_on_a_tiny_recorded_dataset_gives_a_checkpoint_that_acts(t
         a = tracker.act(obs)
         assert a.shape == (9,) and np.all(np.isfinite(a))
         obs, *_ = env.step(a)
-    assert tracker.n_calls == 2  # one model call per k_h = 5 steps
+    assert tracker.n_calls == 3  # the default execution calls the model every 2 steps
     assert tracker.last_horizon.shape == (10, 9)
     # ... and LeRobot's evaluator runs it on our env (the README's lerobot-eval command)
     res = subprocess.run([str(REPO / ".venv" / "bin" / "lerobot-eval"), "--env.discover_packages_path=policies.lerobot_env",
@@ -162,7 +162,7 @@ def test_shipped_checkpoint_loads_and_acts_within_the_size_budget():
         R = vec9_to_pose(a, strict=True)[:3, :3]  # the env accepts it: a valid pose
         assert np.linalg.det(R) == pytest.approx(1.0)
         obs, *_ = env.step(a)
-    assert tracker.n_calls == 1
+    assert tracker.n_calls == 3  # the default replans every 2 steps: steps 0, 2 and 4
 
 
 def test_n_samples_averages_horizons_denoised_in_one_batch():
@@ -258,8 +258,8 @@ def test_prefix_execution_runs_the_first_k_h_poses_at_their_own_steps():
     model is called again after them; ``"tail"`` ends the same call at the horizon's last pose instead."""
     env = _env()
     obs, info = env.reset(seed=0)
-    pre = DiffusionTracker(config=DiffusionTrackerConfig(execute="prefix"), seed=2)
-    tail = DiffusionTracker(seed=2)
+    pre = DiffusionTracker(config=DiffusionTrackerConfig(execute="prefix", replan_every=None), seed=2)
+    tail = DiffusionTracker(config=DiffusionTrackerConfig(execute="tail", replan_every=None), seed=2)
     pre.reset(obs, info)
     tail.reset(obs, info)
     acts = [pre.act(obs) for _ in range(5)]
@@ -282,7 +282,7 @@ def test_replan_every_calls_the_model_sooner_from_the_current_pose():
     the default replans after all ``k_h`` (the paper's ``t <- t + k_h``)."""
     env = _env()
     obs, info = env.reset(seed=0)
-    fast = DiffusionTracker(config=DiffusionTrackerConfig(replan_every=1), seed=4)
+    fast = DiffusionTracker(config=DiffusionTrackerConfig(execute="tail", replan_every=1), seed=4)
     fast.reset(obs, info)
     for step in range(3):
         a = fast.act(obs)
@@ -290,7 +290,7 @@ def test_replan_every_calls_the_model_sooner_from_the_current_pose():
         first = receding_horizon_targets(vec9_to_pose(obs["agent_pos"]), fast.last_horizon, 5)[0]
         np.testing.assert_allclose(a, first, atol=1e-12)
         obs, *_ = env.step(a)
-    paper = DiffusionTracker(seed=4)
+    paper = DiffusionTracker(config=DiffusionTrackerConfig.paper(), seed=4)
     paper.reset(obs, info)
     for _ in range(5):
         paper.act(obs)
@@ -301,17 +301,21 @@ def test_replan_every_calls_the_model_sooner_from_the_current_pose():
 
 
 def test_trial_tag_names_every_departure_from_the_papers_execution():
-    """Benchmark trial keys carry the execution: empty for the paper's single sample, and every
-    setting that changes the actions appears, so no two executions share trials."""
-    paper = DiffusionTrackerConfig(n_samples=1, inference_steps=None)
+    """Benchmark trial keys carry the execution: empty for the paper's Alg. 2 (``paper()``), and
+    every setting that changes the actions appears, so no two executions share trials."""
+    paper = DiffusionTrackerConfig.paper()
     assert paper.trial_tag == ""
-    assert DiffusionTrackerConfig().trial_tag == "n2-ddim8"
-    variants = [DiffusionTrackerConfig(n_samples=2, combine="medoid"), DiffusionTrackerConfig(execute="prefix"),
-                DiffusionTrackerConfig(replan_every=1), DiffusionTrackerConfig(inference_steps=10),
-                DiffusionTrackerConfig(executed_tail=4)]
+    assert (paper.n_samples, paper.inference_steps, paper.execute, paper.executed_tail, paper.replan_every) == (
+        1, None, "tail", 5, None)
+    assert DiffusionTrackerConfig().trial_tag == "n2-ddim8-prefix5-replan2"
+    variants = [DiffusionTrackerConfig.paper(n_samples=2), DiffusionTrackerConfig.paper(n_samples=2, combine="medoid"),
+                DiffusionTrackerConfig.paper(execute="prefix"), DiffusionTrackerConfig.paper(replan_every=1),
+                DiffusionTrackerConfig.paper(inference_steps=10), DiffusionTrackerConfig.paper(executed_tail=4),
+                DiffusionTrackerConfig()]
     tags = [v.trial_tag for v in variants]
-    assert len(set(tags + ["n2-ddim8"])) == len(tags) + 1 and all("|" not in t for t in tags)
-    assert DiffusionTrackerConfig(replan_every=5).trial_tag == "n2-ddim8"  # = k_h: the paper's replanning
+    assert len(set(tags + [""])) == len(tags) + 1 and all("|" not in t for t in tags)
+    assert DiffusionTrackerConfig.paper(replan_every=5).trial_tag == ""  # = k_h: the paper's replanning
+    assert DiffusionTrackerConfig.paper(device="cpu") == paper
 
 
 @_NO_CKPT

@@ -92,7 +92,7 @@ def test_a_resampled_dataset_trains_and_its_tracker_takes_the_poses_at_the_contr
                          capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    pre = DiffusionTracker(ckpt, DiffusionTrackerConfig(execute="prefix"))
+    pre = DiffusionTracker(ckpt, DiffusionTrackerConfig(execute="prefix", replan_every=None))
     assert pre.observation_stride == 2
     obs, info = env.reset(seed=1)
     pre.reset(obs, info)

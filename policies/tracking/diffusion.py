@@ -11,10 +11,15 @@ model with every position relative to the current flange); this module executes 
 * The model samples a horizon by DDIM denoising. LeRobot's horizon starts at the oldest observed
   frame, so the ``K`` future poses ``bTe^{t+1:t+K}`` are ``horizon[H-1 : H-1+K]`` (the action at
   frame ``t`` is the flange target reached at ``t+1``).
-* Unlike LeRobot's ``select_action`` (the *first* ``n_action_steps``), we keep the *last*
-  ``k_h`` poses ``bTe^{t+K-k_h+1:t+K}``, time-parameterise the path from the current ``bTe``
-  through them over ``k_h`` control periods (uniform in a combined translation + rotation arc
-  length), execute it step by step (the env's IK servos each target) and then replan.
+* The paper's execution (Alg. 2, ``DiffusionTrackerConfig.paper()``): unlike LeRobot's
+  ``select_action`` (the *first* ``n_action_steps``), keep the *last* ``k_h`` poses
+  ``bTe^{t+K-k_h+1:t+K}``, time-parameterise the path from the current ``bTe`` through them over
+  ``k_h`` control periods (uniform in a combined translation + rotation arc length), execute it
+  step by step (the env's IK servos each target) and then replan.
+* The default (``DiffusionTrackerConfig()``): the first predicted poses, at the control instants
+  they were predicted for, replanned after 2 of them, two horizons averaged per call; it tracks
+  random motion far better than the paper's execution on our simulated Table II (see
+  :class:`DiffusionTrackerConfig`).
 """
 
 from __future__ import annotations
@@ -57,24 +62,30 @@ ENV_KEY = "observation.environment_state"
 
 @dataclass(frozen=True)
 class DiffusionTrackerConfig:
-    """Receding-horizon execution (paper defaults: ``H=5, K=10, k_h=5``).
+    """Receding-horizon execution of the trained model (``H=5, K=10, k_h=5`` as in the paper).
+
+    **Default vs the paper.** :meth:`paper` is Alg. 2 exactly: one horizon of the checkpoint's 10
+    DDIM steps per call, the path through its *last* ``k_h = 5`` poses executed over ``k_h`` control
+    periods, then replanned (``execute="tail"``, ``replan_every=None``). The default executes the
+    horizon's first predicted poses instead and replans after 2 of them (``execute="prefix"``,
+    ``replan_every=2``), with two horizons of 8 DDIM steps averaged per call: on the shipped
+    checkpoint's 320 held-out Table II trials (``benchmarks/results/tracking.md``) it keeps the part
+    in view in random motion far more often (the tail is 0.5 s of open loop, and the model's
+    prediction of how far the part goes in random motion falls short), at one call per 2 control
+    steps. Both are rows of that table.
 
     ``rotation_weight`` (m/rad) weighs rotation against translation in the arc length that
-    time-parameterises the executed segment; ``device`` is where the model runs.
-    ``n_samples``: horizons denoised per call (one batch), combined before the tail is taken --
+    time-parameterises the executed tail; ``device`` is where the model runs.
+    ``n_samples``: horizons denoised per call (one batch), combined before execution --
     1 is the paper's single sample; more trade latency for less sampling jitter (the model's
-    spread grows from ~9 mm at the first to ~31 mm at the last predicted pose). The defaults,
-    two horizons averaged with 8 DDIM steps each, were chosen on the shipped checkpoint's 320
-    held-out Table II trials (``benchmarks/results/tracking.md``: 79 % vs the single 10-step
-    sample's 75 %, at about the same latency per call); ``n_samples=1, inference_steps=None``
-    is the paper's execution exactly. ``combine``: how
+    spread grows from ~9 mm at the first to ~31 mm at the last predicted pose). ``combine``: how
     they become one: ``"mean"`` (positions, and R6D re-orthonormalised) or ``"medoid"`` (the
     sampled horizon closest to all the others, summed position distance over its poses: one
     consistent sample, an outlier never chosen). ``inference_steps``: DDIM denoising steps per
     call (``None``: the checkpoint's ``num_inference_steps``, 10 for the plugin's default);
     latency grows linearly with it. ``execute``: ``"tail"`` (the paper's Alg. 2: the path through
     the last ``k_h`` poses, so the camera reaches the horizon's last pose after ``k_h`` steps) or
-    ``"prefix"`` (Diffusion Policy's and LeRobot's default: the first ``k_h`` poses, each at the
+    ``"prefix"`` (Diffusion Policy's and LeRobot's: the first ``k_h`` poses, each at the
     step it was predicted for). ``replan_every``: control steps executed before the next call
     (``None``: all ``k_h``, the paper's ``t <- t + k_h``); a smaller value re-denoises sooner from
     a fresh history and drops the rest of the segment (receding horizon in the MPC sense: more
@@ -96,8 +107,8 @@ class DiffusionTrackerConfig:
     n_samples: int = 2
     combine: str = "mean"
     inference_steps: int | None = 8
-    execute: str = "tail"
-    replan_every: int | None = None
+    execute: str = "prefix"
+    replan_every: int | None = 2
 
     def __post_init__(self) -> None:
         if self.history < 1:
@@ -120,11 +131,19 @@ class DiffusionTrackerConfig:
         if self.inference_steps is not None and self.inference_steps < 1:
             raise ValueError(f"inference_steps must be >= 1 (or None for the checkpoint's), got {self.inference_steps}")
 
+    @classmethod
+    def paper(cls, **overrides: Any) -> "DiffusionTrackerConfig":
+        """The paper's Alg. 2 exactly: one horizon of the checkpoint's DDIM steps per call, the path
+        through its last ``k_h`` poses executed over ``k_h`` steps, then replanned
+        (``trial_tag == ""``); ``overrides`` set other fields (``device``, ...)."""
+        return cls(**{"n_samples": 1, "inference_steps": None, "execute": "tail", "replan_every": None, **overrides})
+
     @property
     def trial_tag(self) -> str:
         """What a benchmark trial key adds to the checkpoint digest for this execution: ``""`` for
-        the paper's (one sample, the checkpoint's DDIM steps, tail of ``k_h = 5``, replanned after
-        all of it), else e.g. ``"n2-ddim8"``; ``|`` never occurs in it."""
+        the paper's (:meth:`paper`: one sample, the checkpoint's DDIM steps, tail of ``k_h = 5``,
+        replanned after all of it), else e.g. ``"n2-ddim8-prefix5-replan2"`` (the default);
+        ``|`` never occurs in it."""
         parts = []
         if self.n_samples != 1:
             parts.append(f"n{self.n_samples}" + ("-medoid" if self.combine == "medoid" else ""))
