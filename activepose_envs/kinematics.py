@@ -190,14 +190,17 @@ class ArmIK:
 
     def step_towards(
         self, T_base_site: NDArray[np.float64], qpos: NDArray[np.float64], period: float,
-        max_velocity: float = 2.0, iterations: int = 3,
+        max_velocity: float = 2.0, iterations: int = 3, avoid_collisions: bool = False,
     ) -> IKResult:
         """The nearest motion towards a target that one control ``period`` allows.
 
         Runs ``iterations`` differential-IK steps whose joint speed is capped at
         ``max_velocity`` (rad/s) over ``period`` seconds in total, starting from ``qpos``. The
         result's ``converged`` says whether the target was reached; otherwise the motion is
-        the clipped, feasible part of it (``reason == "clipped"``).
+        the clipped, feasible part of it (``reason == "clipped"``). ``avoid_collisions`` adds
+        mink's ``CollisionAvoidanceLimit`` (the arm vs the table, the other arm and the cell, as
+        in :meth:`solve`) to every step's QP: a redundant arm then uses its null space to keep
+        its links ``min_collision_distance`` clear instead of driving one into the table.
         """
         t0 = time.perf_counter()
         T_base_site = np.asarray(T_base_site, dtype=float)
@@ -211,8 +214,8 @@ class ArmIK:
             prefix = SENSING if self.arm == "sensing" else MANIP
             vel = {prefix + j: max_velocity for j in ARM_JOINTS}
             self._step_limits = (max_velocity, [mink.ConfigurationLimit(self.model), mink.VelocityLimit(self.model, vel)])
-        res = self._run(q0, T_world_target, self._step_limits[1], iterations, dt=period / iterations,
-                        stall=False)
+        limits = self._step_limits[1] + ([self._collision_limit] if avoid_collisions else [])
+        res = self._run(q0, T_world_target, limits, iterations, dt=period / iterations, stall=False)
         if not res.converged:
             res.reason = "clipped"
         res.time_ms = (time.perf_counter() - t0) * 1e3

@@ -74,9 +74,12 @@ def _setup(method_name: str, job: dict):
 #: where it was (v3: commit 759e7fe's table, same session). 5: the embedded assessor is trained
 #: on 840 views (was 360), so every method whose estimation asks it (Random-NBV, ActivePose) is
 #: rerun; the others did not change and keep their version 4 trials (:data:`METHOD_VERSIONS`).
-RESULTS_VERSION = 5
+#: 6: the manipulation arm's insertion steps avoid collisions (mink's CollisionAvoidanceLimit in
+#: ``ArmIK.step_towards``; a low socket had link 5 pressed on the table and the peg dragged into a
+#: jam), which every method's insertion runs: all rerun.
+RESULTS_VERSION = 6
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
-METHOD_VERSIONS = {"fixed_view+world_camera": 4, "fixed_view+pose_servo": 4, "oracle+pose_servo": 4}
+METHOD_VERSIONS: dict[str, int] = {}
 
 
 def version_of(method: str) -> int:

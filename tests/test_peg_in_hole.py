@@ -96,6 +96,16 @@ def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env, s
     assert info["socket_ever_tracked"] and info["is_success"], info["failure_cause"]
 
 
+def test_a_low_socket_is_reached_without_pressing_the_arm_on_the_table(env):
+    """Seed 35: on the descent to this socket the manipulation arm's posture puts link 5 on the
+    table; without collision avoidance in its IK steps the table held the link and the peg was
+    dragged 14 mm sideways into a jam (the privileged true-pose reference failed there). The arm's
+    steps keep its links clear (mink's CollisionAvoidanceLimit), so the peg seats."""
+    info = _insert(env, None, seed=35)
+    assert info["is_success"], (info["failure_cause"], info["seat"])
+    assert info["seat"]["lateral_mm"] < 1.0
+
+
 def test_flipped_estimate_grasps_wrong_and_jams(env):
     info = _insert(env, lambda T: T @ FLIP)
     assert not info["is_success"]
