@@ -111,6 +111,16 @@ class ArmIK:
             minimum_distance_from_collisions=config.min_collision_distance,
             collision_detection_distance=config.collision_detection_distance,
         )
+        other_base = ids.manip_base_body if arm == "sensing" else ids.sensing_base_body
+        other_arm = set(mink.get_subtree_geom_ids(model, other_base))
+        #: step_towards(avoid_collisions=True): the table and the cell only (the other arm moves
+        #: and keeps clear of this one itself)
+        self._static_collision_limit = mink.CollisionAvoidanceLimit(
+            model,
+            geom_pairs=[(arm_geoms, [g for g in others if g not in other_arm])],
+            minimum_distance_from_collisions=config.min_collision_distance,
+            collision_detection_distance=config.collision_detection_distance,
+        )
         jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + j) for j in ARM_JOINTS]
         self.joint_lower = model.jnt_range[jids, 0].copy()
         self.joint_upper = model.jnt_range[jids, 1].copy()
@@ -198,9 +208,10 @@ class ArmIK:
         ``max_velocity`` (rad/s) over ``period`` seconds in total, starting from ``qpos``. The
         result's ``converged`` says whether the target was reached; otherwise the motion is
         the clipped, feasible part of it (``reason == "clipped"``). ``avoid_collisions`` adds
-        mink's ``CollisionAvoidanceLimit`` (the arm vs the table, the other arm and the cell, as
-        in :meth:`solve`) to every step's QP: a redundant arm then uses its null space to keep
-        its links ``min_collision_distance`` clear instead of driving one into the table.
+        mink's ``CollisionAvoidanceLimit`` between the arm and the *static* geometry (the table
+        and the cell; not the other arm, which moves and keeps clear of this one itself) to every
+        step's QP: a redundant arm then uses its null space to keep its links
+        ``min_collision_distance`` clear instead of driving one into the table.
         """
         t0 = time.perf_counter()
         T_base_site = np.asarray(T_base_site, dtype=float)
@@ -214,7 +225,7 @@ class ArmIK:
             prefix = SENSING if self.arm == "sensing" else MANIP
             vel = {prefix + j: max_velocity for j in ARM_JOINTS}
             self._step_limits = (max_velocity, [mink.ConfigurationLimit(self.model), mink.VelocityLimit(self.model, vel)])
-        limits = self._step_limits[1] + ([self._collision_limit] if avoid_collisions else [])
+        limits = self._step_limits[1] + ([self._static_collision_limit] if avoid_collisions else [])
         res = self._run(q0, T_world_target, limits, iterations, dt=period / iterations, stall=False)
         if not res.converged:
             res.reason = "clipped"

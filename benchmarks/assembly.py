@@ -76,8 +76,10 @@ def _setup(method_name: str, job: dict):
 #: rerun; the others did not change and keep their version 4 trials (:data:`METHOD_VERSIONS`).
 #: 6: the manipulation arm's insertion steps avoid collisions (mink's CollisionAvoidanceLimit in
 #: ``ArmIK.step_towards``; a low socket had link 5 pressed on the table and the peg dragged into a
-#: jam), which every method's insertion runs: all rerun.
-RESULTS_VERSION = 6
+#: jam), which every method's insertion runs: all rerun. 7: they avoid the static geometry only
+#: (in 6 also the sensing arm, so the manipulation arm gave way to a nearby camera: results/
+#: archive/assembly_v6.md).
+RESULTS_VERSION = 7
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 
@@ -89,7 +91,7 @@ def version_of(method: str) -> int:
 
 def _checkpoint_tag(checkpoint: str | None) -> str:
     """Content hash of the diffusion checkpoint a method uses, plus how it is executed when that is
-    not the paper's single sample (``DiffusionTrackerConfig.trial_tag``, e.g. ``+n2-ddim8``): part
+    not the paper's (``DiffusionTrackerConfig.trial_tag``, e.g. ``+n2-ddim8-prefix5-replan2``): part
     of its trials' keys, so trials of another checkpoint or execution are never reused."""
     from policies.tracking.diffusion import DiffusionTrackerConfig, checkpoint_digest
 

@@ -715,8 +715,8 @@ class PegInHoleEnv(EstimationEnv):
             rs.q = self.data.qpos[ids.sensing_qpos].copy()
             rs.reason = "held (the motion would collide)"
         T_mb_b = invert(self.T_world_mbase) @ self.T_world_base
-        # the manipulation arm keeps its links off the table and the other arm (a low socket
-        # otherwise has link 5 pressed on the table and the peg dragged sideways into a jam)
+        # the manipulation arm keeps its links off the table and the cell (a low socket otherwise
+        # has link 5 pressed on the table and the peg dragged sideways into a jam)
         rm = self.manip_ik.step_towards(T_mb_b @ T_bt_target, self.data.qpos, self.dt, cfg.manip_max_velocity,
                                         cfg.ik_iterations, avoid_collisions=True)
         q0s, q0m = self.data.qpos[ids.sensing_qpos].copy(), self.data.qpos[ids.manip_qpos[:7]].copy()
