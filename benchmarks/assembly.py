@@ -78,8 +78,10 @@ def _setup(method_name: str, job: dict):
 #: ``ArmIK.step_towards``; a low socket had link 5 pressed on the table and the peg dragged into a
 #: jam), which every method's insertion runs: all rerun. 7: they avoid the static geometry only
 #: (in 6 also the sensing arm, so the manipulation arm gave way to a nearby camera: results/
-#: archive/assembly_v6.md).
-RESULTS_VERSION = 7
+#: archive/assembly_v6.md). 8: the insertion controller goes on descending when the socket's
+#: walls hide the peg inside the hole (``InsertionConfig.blind_depth``; it held until the env
+#: called a pose-loss: archive/assembly_v7*.md).
+RESULTS_VERSION = 8
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

@@ -106,6 +106,15 @@ def test_a_low_socket_is_reached_without_pressing_the_arm_on_the_table(env):
     assert info["seat"]["lateral_mm"] < 1.0
 
 
+def test_the_descent_goes_on_when_the_socket_walls_hide_the_peg(env):
+    """Seed 39: from ~22 mm inside the hole the socket hides the peg from the held camera (visible
+    fraction < 0.3, the tracker invalid); the controller used to hold there until the env called
+    it a pose-loss. Inside the hole (commanded tip deeper than ``blind_depth``) the walls guide
+    the peg, so the descent goes on from the averaged grasp offset and the peg seats."""
+    info = _insert(env, None, seed=39)
+    assert info["is_success"], (info["failure_cause"], info["seat"])
+
+
 def test_flipped_estimate_grasps_wrong_and_jams(env):
     info = _insert(env, lambda T: T @ FLIP)
     assert not info["is_success"]

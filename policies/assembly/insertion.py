@@ -18,8 +18,11 @@ what that policy consumes, the tracked peg and socket poses. Each 0.1 s step:
    approached at most ``max_step`` / ``max_rot_step`` per step.
 3. Force guard: while the measured contact force exceeds ``force_guard`` the depth is not
    increased (the arm presses no harder; a jammed peg stays jammed and the env reports it).
-4. Without a valid peg frame the TCP holds; without any socket frame it goes to the hover
-   pose over the socket's nominal (prior) pose and waits there.
+4. Without a valid peg frame the TCP holds -- except once the commanded tip is more than
+   ``blind_depth`` inside the hole: there the socket's walls hide the peg from any viewpoint
+   and guide it, so the descent goes on from the averaged grasp offset and socket pose (a peg
+   lost before it entered still holds). Without any socket frame it goes to the hover pose over
+   the socket's nominal (prior) pose and waits there.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ class InsertionConfig:
     #: the env's hand-over carries the peg upright over the socket: start with the final approach
     start_stage: str = "transfer"
     via_tol: float = 0.01  # m: a via point counts as reached
+    #: m the commanded tip must be inside the hole before the descent continues without a peg frame
+    blind_depth: float = 0.005
 
 
 class _RunningPose:
@@ -105,8 +110,9 @@ class PoseInsertionController:
         cfg = self.config
         peg_ok, _ = self._update(obs)
         T_bt = vec9_to_pose(obs["tcp_pose"])
-        if self._grasp.n == 0 or not peg_ok and self.stage == "insert":
-            return pose_to_vec9(self._hold)  # no measurement of the peg: hold
+        inside = self.stage == "insert" and self.depth > cfg.blind_depth
+        if self._grasp.n == 0 or not peg_ok and self.stage == "insert" and not inside:
+            return pose_to_vec9(self._hold)  # no measurement of the peg (and not guided by the hole): hold
         T_tp = self._grasp.mean()
         seen = self._socket.n > 0
         T_bs = self._socket.mean() if seen else self._prior
