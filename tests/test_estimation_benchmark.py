@@ -50,7 +50,7 @@ def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
     assert "Fixed-View" in md and "random/peg 4" in md
 
 
-def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries():
+def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(monkeypatch):
     from benchmarks.assembly import RESULTS_VERSION as ASM_V, version_of
     from benchmarks.estimation import CARRIED, RESULTS_VERSION, current_record
 
@@ -62,6 +62,11 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries():
     assert current_record({"version": 1, "methods": {"fixed_view": {}}}) is None
     now = {"version": RESULTS_VERSION, "methods": {"activepose": {}}}
     assert current_record(now) is now
-    # Table V: the methods whose estimation asks the assessor take the current version
-    assert version_of("activepose") == version_of("random_nbv+pose_servo") == ASM_V
-    assert version_of("fixed_view+pose_servo") < ASM_V and version_of("oracle+pose_servo") < ASM_V
+    # Table V: version 8 changed every method's insertion, so no method carries earlier trials;
+    # a method listed in METHOD_VERSIONS would take that version instead
+    from benchmarks import assembly
+
+    assert assembly.METHOD_VERSIONS == {}
+    assert version_of("activepose") == version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == ASM_V
+    monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
+    assert version_of("fixed_view+pose_servo") == 4 and version_of("activepose") == ASM_V
