@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.assessors.polar_cnn import PolarCNNConfig
+from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
 
@@ -60,9 +60,7 @@ UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
 
 
 #: Ablations that are ActivePose with another assessor: method -> EmbeddedConfig fields / VLM prompt.
-EMBEDDED_VARIANTS: dict[str, dict[str, Any]] = {
-    "activepose_ex_canonical": {"exemplars": "canonical"}, "activepose_ex_random": {"exemplars": "random"},
-    "activepose_cnn": {"cnn": PolarCNNConfig()}}
+EMBEDDED_VARIANTS = EMBEDDED_ASSESSOR_VARIANTS
 VLM_VARIANTS = {"activepose_text_only": "text_only", "activepose_random_exemplars": "random_exemplars"}
 ASSESSOR_VARIANTS = {**EMBEDDED_VARIANTS, **VLM_VARIANTS}
 

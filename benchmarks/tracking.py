@@ -263,7 +263,6 @@ def main(argv: list[str] | None = None) -> None:
         if "diffusion_paper" in methods and "diffusion" in methods and \
                 tracker_cfgs["diffusion"].trial_tag == tracker_cfgs["diffusion_paper"].trial_tag:
             ap.error("with these flags 'diffusion' is the paper's execution: drop 'diffusion_paper' from --methods")
-        tracker_cfg = tracker_cfgs["diffusion"]
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
@@ -341,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
                       f"over {lat['calls']} calls with {lat['threads']} torch threads (dedicated run after the trials); "
                       f"inside the trials (1 thread per worker, {args.workers} workers) median "
                       f"{np.median(per_call) if per_call else float('nan'):.1f} ms per call, one call per "
-                      f"{cfg.replan_every or cfg.executed_tail} steps\n")
+                      f"{n_run} steps\n")
         log = ckpt.parent / "train.log"
         if log.is_file():
             png = args.out / "tracking_training_curve.png"

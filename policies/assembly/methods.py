@@ -107,18 +107,17 @@ def make_estimation_agent(kind: str, part, workcell_config=None):
     if kind == "oracle":
         return OracleEstimate()
     try:
-        from policies.estimation import make_agent
+        from policies.estimation import EMBEDDED_ASSESSOR_VARIANTS, make_agent
     except ImportError:
         if kind != "fixed_view":
             raise RuntimeError(f"estimation method {kind!r} needs policies.estimation (the NBV agent)") from None
         return EstimateOnce(part)
-    if kind == "activepose_cnn":
+    if kind in EMBEDDED_ASSESSOR_VARIANTS:  # Alg. 1 with another embedded assessor (activepose_cnn)
         from activepose_envs.perception import RenderCompareEstimator
         from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig
-        from policies.assessors.polar_cnn import PolarCNNConfig
 
         estimator = RenderCompareEstimator(part)
-        assessor = EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(cnn=PolarCNNConfig()))
+        assessor = EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(**EMBEDDED_ASSESSOR_VARIANTS[kind]))
         return make_agent("activepose", part, assessor=assessor, estimator=estimator, workcell_config=workcell_config)
     return make_agent(kind, part, workcell_config=workcell_config)
 

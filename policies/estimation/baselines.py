@@ -22,6 +22,8 @@ import numpy as np
 
 from activepose_envs.perception.protocol import Observation, PoseEstimator
 
+from policies.assessors.polar_cnn import PolarCNNConfig
+
 from .agent import ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
 
 
@@ -86,6 +88,13 @@ AGENTS: dict[str, type[NBVAgent]] = {
 }
 
 
+#: ActivePose ablations that run Alg. 1 unchanged with another embedded assessor: method ->
+#: ``EmbeddedConfig`` fields (the estimation benchmark's Table III and the assembly's rows).
+EMBEDDED_ASSESSOR_VARIANTS: dict[str, dict[str, Any]] = {
+    "activepose_ex_canonical": {"exemplars": "canonical"}, "activepose_ex_random": {"exemplars": "random"},
+    "activepose_cnn": {"cnn": PolarCNNConfig()}}
+
+
 def make_agent(method: str, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(),
                **kwargs: Any) -> NBVAgent:
     """An agent by method name; ``"activepose_lam0.3"`` etc. give ActivePose with another lambda,
@@ -103,5 +112,5 @@ def make_agent(method: str, part, assessor=None, estimator=None, config: ActiveP
     return cls(part, assessor, estimator, config, **kwargs)
 
 
-__all__ = ["AGENTS", "AssessorNBVAgent", "EntropyNBVAgent", "EpisodeTrace", "FixedViewAgent", "RandomNBVAgent",
+__all__ = ["AGENTS", "EMBEDDED_ASSESSOR_VARIANTS", "AssessorNBVAgent", "EntropyNBVAgent", "EpisodeTrace", "FixedViewAgent", "RandomNBVAgent",
            "make_agent"]
