@@ -17,6 +17,7 @@ iteration cap.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import mink
@@ -105,6 +106,7 @@ class ArmIK:
         others = [g for g in self._obstacle_geoms(arm_geoms) if g not in self._ignore]
         #: Collision geoms of the moving arm (with its camera or hand).
         self.arm_geoms: set[int] = set(arm_geoms)
+        self._arm_geom_list = list(arm_geoms)
         self._collision_limit = mink.CollisionAvoidanceLimit(
             model,
             geom_pairs=[(arm_geoms, others)],
@@ -115,12 +117,9 @@ class ArmIK:
         other_arm = set(mink.get_subtree_geom_ids(model, other_base))
         #: step_towards(avoid_collisions=True): the table and the cell only (the other arm moves
         #: and keeps clear of this one itself)
-        self._static_collision_limit = mink.CollisionAvoidanceLimit(
-            model,
-            geom_pairs=[(arm_geoms, [g for g in others if g not in other_arm])],
-            minimum_distance_from_collisions=config.min_collision_distance,
-            collision_detection_distance=config.collision_detection_distance,
-        )
+        self._static_geoms = [g for g in others if g not in other_arm]
+        #: one CollisionAvoidanceLimit per set of static geoms a step may touch
+        self._static_collision_limits: dict[frozenset[int], mink.CollisionAvoidanceLimit] = {}
         jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + j) for j in ARM_JOINTS]
         self.joint_lower = model.jnt_range[jids, 0].copy()
         self.joint_upper = model.jnt_range[jids, 1].copy()
@@ -201,6 +200,7 @@ class ArmIK:
     def step_towards(
         self, T_base_site: NDArray[np.float64], qpos: NDArray[np.float64], period: float,
         max_velocity: float = 2.0, iterations: int = 3, avoid_collisions: bool = False,
+        may_touch: Iterable[int] = (),
     ) -> IKResult:
         """The nearest motion towards a target that one control ``period`` allows.
 
@@ -211,7 +211,10 @@ class ArmIK:
         mink's ``CollisionAvoidanceLimit`` between the arm and the *static* geometry (the table
         and the cell; not the other arm, which moves and keeps clear of this one itself) to every
         step's QP: a redundant arm then uses its null space to keep its links
-        ``min_collision_distance`` clear instead of driving one into the table.
+        ``min_collision_distance`` clear instead of driving one into the table. ``may_touch``
+        (geom ids) leaves static geoms out of that set: the target of a contact task, e.g. the
+        socket an insertion pushes the grasped part into, which the arm must be allowed to
+        approach closer than the clearance (the caller watches that contact itself).
         """
         t0 = time.perf_counter()
         T_base_site = np.asarray(T_base_site, dtype=float)
@@ -225,12 +228,31 @@ class ArmIK:
             prefix = SENSING if self.arm == "sensing" else MANIP
             vel = {prefix + j: max_velocity for j in ARM_JOINTS}
             self._step_limits = (max_velocity, [mink.ConfigurationLimit(self.model), mink.VelocityLimit(self.model, vel)])
-        limits = self._step_limits[1] + ([self._static_collision_limit] if avoid_collisions else [])
+        limits = self._step_limits[1] + ([self._static_collision_limit(may_touch)] if avoid_collisions else [])
         res = self._run(q0, T_world_target, limits, iterations, dt=period / iterations, stall=False)
         if not res.converged:
             res.reason = "clipped"
         res.time_ms = (time.perf_counter() - t0) * 1e3
         return res
+
+    def _static_collision_limit(self, may_touch: Iterable[int]) -> mink.CollisionAvoidanceLimit:
+        key = frozenset(int(g) for g in may_touch)
+        limit = self._static_collision_limits.get(key)
+        if limit is None:
+            unknown = key - set(self._static_geoms)
+            if unknown:
+                raise ValueError(f"may_touch: geoms {sorted(unknown)} are not static obstacles of the "
+                                 f"{self.arm} arm (its own links, the other arm and ignored geoms are "
+                                 "never avoided by step_towards)")
+            cfg = self.config
+            limit = mink.CollisionAvoidanceLimit(
+                self.model,
+                geom_pairs=[(self._arm_geom_list, [g for g in self._static_geoms if g not in key])],
+                minimum_distance_from_collisions=cfg.min_collision_distance,
+                collision_detection_distance=cfg.collision_detection_distance,
+            )
+            self._static_collision_limits[key] = limit
+        return limit
 
     def _run(self, q0, T_world_target, limits, max_iterations: int | None = None, dt: float | None = None,
              stall: bool = True) -> IKResult:

@@ -80,8 +80,10 @@ def _setup(method_name: str, job: dict):
 #: (in 6 also the sensing arm, so the manipulation arm gave way to a nearby camera: results/
 #: archive/assembly_v6.md). 8: the insertion controller goes on descending when the socket's
 #: walls hide the peg inside the hole (``InsertionConfig.blind_depth``; it held until the env
-#: called a pose-loss: archive/assembly_v7*.md).
-RESULTS_VERSION = 8
+#: called a pose-loss: archive/assembly_v7*.md). 9: those steps leave the socket out of the
+#: avoided geometry (the hand was kept 5 mm off its top: 73 of v8's 514 seated trials stopped at
+#: 28.2-28.4 of 30 mm, one at 27.9 failed; archive/assembly_v8*.md).
+RESULTS_VERSION = 9
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

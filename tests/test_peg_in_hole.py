@@ -115,6 +115,23 @@ def test_the_descent_goes_on_when_the_socket_walls_hide_the_peg(env):
     assert info["is_success"], (info["failure_cause"], info["seat"])
 
 
+def test_the_hand_may_come_close_to_the_socket_top(env):
+    """Seed 39 again: seating the peg brings the hand within the IK's 5 mm collision clearance
+    of the socket's top. The socket is the insertion's target (left out of the avoided geometry,
+    the force guard watches that contact), so the peg goes to the floor of the hole; avoided, the
+    descent was clipped at 28.3 of 30 mm, 0.3 mm from failing "seated"."""
+    info = _insert(env, None, seed=39)
+    assert info["is_success"], (info["failure_cause"], info["seat"])
+    assert info["seat"]["insertion_mm"] > SOCKET_DEPTH * 1e3 - 0.5
+
+
+def test_step_towards_refuses_to_touch_what_it_never_avoids(env):
+    ik = env.unwrapped.manip_ik
+    with pytest.raises(ValueError, match="not static obstacles"):
+        ik.step_towards(np.eye(4), env.unwrapped.data.qpos, 0.05, avoid_collisions=True,
+                        may_touch=sorted(ik.arm_geoms)[:1])
+
+
 def test_flipped_estimate_grasps_wrong_and_jams(env):
     info = _insert(env, lambda T: T @ FLIP)
     assert not info["is_success"]

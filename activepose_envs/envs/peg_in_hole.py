@@ -716,9 +716,11 @@ class PegInHoleEnv(EstimationEnv):
             rs.reason = "held (the motion would collide)"
         T_mb_b = invert(self.T_world_mbase) @ self.T_world_base
         # the manipulation arm keeps its links off the table and the cell (a low socket otherwise
-        # has link 5 pressed on the table and the peg dragged sideways into a jam)
+        # has link 5 pressed on the table and the peg dragged sideways into a jam), but not off the
+        # socket: the hand must come within the clearance of its top to seat the peg (the force
+        # guard below watches that contact)
         rm = self.manip_ik.step_towards(T_mb_b @ T_bt_target, self.data.qpos, self.dt, cfg.manip_max_velocity,
-                                        cfg.ik_iterations, avoid_collisions=True)
+                                        cfg.ik_iterations, avoid_collisions=True, may_touch=self.socket.geoms)
         q0s, q0m = self.data.qpos[ids.sensing_qpos].copy(), self.data.qpos[ids.manip_qpos[:7]].copy()
         force = 0.0
         for i in range(1, self.n_substeps + 1):
