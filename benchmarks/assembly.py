@@ -82,8 +82,11 @@ def _setup(method_name: str, job: dict):
 #: walls hide the peg inside the hole (``InsertionConfig.blind_depth``; it held until the env
 #: called a pose-loss: archive/assembly_v7*.md). 9: those steps leave the socket out of the
 #: avoided geometry (the hand was kept 5 mm off its top: 73 of v8's 514 seated trials stopped at
-#: 28.2-28.4 of 30 mm, one at 27.9 failed; archive/assembly_v8*.md).
-RESULTS_VERSION = 9
+#: 28.2-28.4 of 30 mm, one at 27.9 failed; archive/assembly_v8*.md). 10: the first tracking
+#: view is searched at more camera distances when the nominal one sees too little of the socket
+#: (``PegInHoleConfig.tracking_standoffs``; seed 21's socket was never tracked by any wrist-camera
+#: method: archive/assembly_v9*.md).
+RESULTS_VERSION = 10
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

@@ -10,7 +10,7 @@ import pytest
 
 import activepose_envs  # noqa: F401
 from activepose_envs.envs.estimation import action_from_poses
-from activepose_envs.envs.peg_in_hole import FAILURE_CAUSES, EstimationPhase
+from activepose_envs.envs.peg_in_hole import FAILURE_CAUSES, EstimationPhase, PegInHoleConfig
 from activepose_envs.geometry import axis_angle_to_matrix, invert, make_pose
 from activepose_envs.insertion import SeatTolerance, SocketFixture, add_socket, seat_state
 from activepose_envs.objects import resolve_object
@@ -83,17 +83,39 @@ def test_perfect_pose_insertion_succeeds(env):
     assert info["peak_force"] < SeatTolerance().max_force
 
 
-@pytest.mark.parametrize("seed", [14, 2])
+@pytest.mark.parametrize("seed", [2])
 def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env, seed):
-    """Seeds 14 and 2: every view the camera can reach before the carry sees <= 20 % of the socket
-    (the arm over the pick area blocks the others); the env carries first (seed 2: with the camera
-    parked at home, where the carry cannot hit it), re-chooses the view, and the insertion starts
-    with the socket in view and succeeds."""
+    """Seed 2: every view the camera can reach before the carry, at every tracking distance, sees
+    <= 20 % of the socket (the arm over the pick area blocks the others); the env carries first
+    (with the camera parked at home, where the carry cannot hit it), re-chooses the view, and the
+    insertion starts with the socket in view and succeeds. (Seed 14 was such a case at the
+    nominal 45 cm alone; from 52 cm it is seen before the carry, see the next test.)"""
     info = _insert(env, None, seed=seed)
     view = info["tracking_view"]
     assert view["order"].startswith("carry first (the camera-first view saw"), view
     assert view["socket_visibility"] >= env.unwrapped.task.min_socket_visibility
     assert info["socket_ever_tracked"] and info["is_success"], info["failure_cause"]
+
+
+@pytest.mark.parametrize("seed", [21, 14])
+def test_a_socket_seen_well_only_from_farther_is_tracked(env, seed):
+    """Seed 21: the socket lies far out on the table; at the nominal 45 cm no reachable view with a
+    free path sees more than 17 % of it past the hovering hand, before or after the carry, so the
+    socket was never tracked ("socket out of view", for every wrist-camera method and the
+    true-pose reference). Seed 14: at 45 cm only after the carry. The view search goes on to the
+    other ``tracking_standoffs`` and tracks from farther away."""
+    info = _insert(env, None, seed=seed)
+    view = info["tracking_view"]
+    assert view["socket_visibility"] >= env.unwrapped.task.min_socket_visibility, view
+    assert f"{env.unwrapped.task.tracking_standoffs[0] * 100:.0f} cm away" not in view["view"], view
+    assert info["socket_ever_tracked"] and info["is_success"], (info["failure_cause"], view)
+
+
+def test_tracking_standoffs_must_be_distances():
+    with pytest.raises(ValueError, match="tracking_standoffs"):
+        PegInHoleConfig(tracking_standoffs=())
+    with pytest.raises(ValueError, match="tracking_standoffs"):
+        PegInHoleConfig(tracking_standoffs=(0.45, -0.4))
 
 
 def test_a_low_socket_is_reached_without_pressing_the_arm_on_the_table(env):

@@ -99,6 +99,9 @@ class PegInHoleConfig:
     lift_height: float = 0.12
     carry_hover: float = 0.07  # m: the carry ends with the peg tip this far above the nominal hole mouth
     survey_standoff: float = 0.45  # m: the wrist camera's view of peg and socket during the pick
+    #: m: camera distances of the first insertion-tracking view, searched in turn (the next only
+    #: when the earlier ones give no view that sees enough of both peg and socket)
+    tracking_standoffs: tuple[float, ...] = (0.45, 0.38, 0.52)
     #: below this visible fraction of the socket in the camera-first tracking view, the peg is
     #: carried first and the view chosen again (the arm over the pick area may block the others)
     min_socket_visibility: float = 0.3
@@ -113,6 +116,11 @@ class PegInHoleConfig:
     jam_steps: int = 30  # pressed this long (> jam_force) without jam_progress deeper: "insertion jam"
     jam_force: float = 5.0  # N
     jam_progress: float = 0.0005  # m
+
+    def __post_init__(self) -> None:
+        if not self.tracking_standoffs or any(not (0.0 < d < 1.5) for d in self.tracking_standoffs):
+            raise ValueError(f"tracking_standoffs must be one or more camera distances in metres in (0, 1.5), "
+                             f"got {self.tracking_standoffs!r}")
 
 
 #: The workcell of this task: the peg's workspace kept clear of the socket region (y > -0.1),
@@ -411,8 +419,31 @@ class PegInHoleEnv(EstimationEnv):
         """After the lift: the first tracking view of the insertion. Of an azimuth x
         elevation grid (aimed between the peg's hover pose and the socket's nominal pose), the
         reachable view, with a collision-free joint path, that sees the most of the peg past
-        the hand in the hover configuration (:meth:`_transfer_configs`) and of the socket. Visibility is ray-cast on the simulated scene; the
-        robot can compute the same from its own arm model and its estimate of the peg."""
+        the hand in the hover configuration (:meth:`_transfer_configs`) and of the socket.
+        The grid is searched at the camera distances of ``tracking_standoffs`` in turn: the
+        next distance only when no view found so far sees ``min_socket_visibility`` of the
+        socket and ``min_visible_fraction`` of the peg (a socket far out on the table can be
+        reachable only from nearer, or visible past the hand only from farther). Visibility is
+        ray-cast on the simulated scene; the robot can compute the same from its own arm model
+        and its estimate of the peg."""
+        task = self.task
+        scored: list[tuple[float, Any, str, float, float]] = []
+        for standoff in task.tracking_standoffs:
+            scored += self._score_tracking_views(T_world_est, standoff)
+            scored.sort(key=lambda c: -c[0])
+            found = self._first_free_view(scored)
+            if found is None:
+                continue
+            path, (_, _, text, sock, peg) = found
+            if (sock >= task.min_socket_visibility and peg >= task.min_visible_fraction) \
+                    or standoff == task.tracking_standoffs[-1]:
+                self._move_sensing(path)
+                return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
+        return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
+
+    def _score_tracking_views(self, T_world_est: NDArray, standoff: float) -> list[tuple[float, Any, str, float, float]]:
+        """``(score, q_view, text, socket visibility, worst peg visibility)`` of every reachable
+        view of the azimuth x elevation grid at camera distance ``standoff`` (two IK branches)."""
         from ..geometry import look_at
 
         ids = self.ids
@@ -422,14 +453,14 @@ class PegInHoleEnv(EstimationEnv):
         peg = (self._socket_prior @ peg_pose_in_socket(-self.task.carry_hover))[:3, 3]
         aim = 0.6 * peg + 0.4 * self._socket_prior[:3, 3]
         K = self.workcell.wrist_intrinsics()
-        scored: list[tuple[float, Any, str]] = []
+        scored: list[tuple[float, Any, str, float, float]] = []
         q_start_home = q_now.copy()
         q_start_home[ids.sensing_qpos] = self.workcell.config.sensing_home
         for el in (30.0, 45.0, 60.0):
             for az in np.arange(-20.0, 340.0, 30.0):
                 e, a = np.radians(el), np.radians(az)
                 d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-                T_view = self.T_base_world @ look_at(aim + self.task.survey_standoff * d, aim)
+                T_view = self.T_base_world @ look_at(aim + standoff * d, aim)
                 # Two IK branches: from the current posture and from home (a different elbow
                 # may reach the view without crossing the other arm).
                 sols = [r.q for r in (self.ik.solve(T_view, q_now), self.ik.solve(T_view, q_start_home)) if r.feasible]
@@ -453,22 +484,25 @@ class PegInHoleEnv(EstimationEnv):
                     self.socket.set_pose(self.data, T_true)
                     sock = sv.visible_fraction if sv.in_fov else 0.0
                     score = min(worst, sock, 0.6) + 0.05 * (worst + sock)  # both well enough in view
-                    scored.append((score, q_view, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, worst peg "
-                                                  f"visibility {worst:.2f}, socket visibility {sock:.2f}", sock))
+                    scored.append((score, q_view, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, "
+                                                  f"{standoff * 100:.0f} cm away, worst peg visibility {worst:.2f}, "
+                                                  f"socket visibility {sock:.2f}", sock, worst))
         self.data.qpos[:] = q_now
         self.data.qvel[:] = qvel
         mujoco.mj_forward(self.model, self.data)
-        scored.sort(key=lambda c: -c[0])
-        # The first good view the arm can reach without sweeping through the other arm:
-        # straight in joint space, or through its home posture.
-        q0 = self.data.qpos[ids.sensing_qpos].copy()
+        return scored
+
+    def _first_free_view(self, scored: list) -> tuple[list[NDArray], tuple] | None:
+        """The first of the (sorted) ``scored`` views the camera can reach without sweeping
+        through the other arm, straight in joint space or through its home posture: its joint
+        path and entry, or None."""
+        q0 = self.data.qpos[self.ids.sensing_qpos].copy()
         q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-        for score, q_goal, text, sock in scored:
-            for path in ([q0, q_goal], [q0, q_home, q_goal]):
+        for entry in scored:
+            for path in ([q0, entry[1]], [q0, q_home, entry[1]]):
                 if all(self._sensing_path_free(a, b) for a, b in zip(path[:-1], path[1:])):
-                    self._move_sensing(path)
-                    return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
-        return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
+                    return path, entry
+        return None
 
     def _move_sensing(self, path: list[NDArray]) -> None:
         """Move the sensing arm along joint-space waypoints (minimum-jerk, then settle)."""
