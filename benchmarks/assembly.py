@@ -258,12 +258,10 @@ def main(argv: list[str] | None = None) -> None:
           if any(camera_of(m) == "diffusion" for m in methods) else []),
     ])
     name = "assembly" if args.placement == "lying" else f"assembly_{args.placement}"
-    write_table(name, header, rows, intro, args.out)
-    md = args.out / f"{name}.md"
-    with open(md, "a") as f:
-        f.write("\n## Failed trials\n\n| method | seed | cause | estimate within 5 mm / 5 deg | grasp error (deg) | "
-                "insertion (mm) | socket in world view |\n|---|---|---|---|---|---|---|\n")
-        f.write("\n".join(failures) + ("\n" if failures else "(none)\n"))
+    failed = ("\n## Failed trials\n\n| method | seed | cause | estimate within 5 mm / 5 deg | grasp error (deg) | "
+              "insertion (mm) | socket in world view |\n|---|---|---|---|---|---|---|\n"
+              + "\n".join(failures) + ("\n" if failures else "(none)\n"))
+    _, md = write_table(name, header, rows, intro, args.out, sections=[failed])
     print(md.read_text())
 
 

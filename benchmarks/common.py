@@ -55,12 +55,34 @@ def provenance(module: str) -> str:
     )
 
 
+#: Sections of a result ``.md`` from the first line that starts with this to the end are notes
+#: written by hand about the runs (dated, saying which run they are about): a rewrite keeps them.
+NOTES_HEADING = "## Notes"
+
+
+def hand_notes(md_path: pathlib.Path) -> str:
+    """The hand-written notes of an existing result file (from its first ``## Notes`` heading to
+    the end), or ``""``."""
+    if not md_path.exists():
+        return ""
+    lines = md_path.read_text().splitlines(keepends=True)
+    for i, line in enumerate(lines):
+        if line.startswith(NOTES_HEADING):
+            return "".join(lines[i:])
+    return ""
+
+
 def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object]], intro: str,
-                out_dir: pathlib.Path | None = None) -> tuple[pathlib.Path, pathlib.Path]:
-    """Write ``<name>.csv`` and ``<name>.md`` (intro + markdown table) into ``out_dir``."""
+                out_dir: pathlib.Path | None = None, sections: Sequence[str] = ()) -> tuple[pathlib.Path, pathlib.Path]:
+    """Write ``<name>.csv`` and ``<name>.md`` (intro + markdown table + ``sections``, markdown
+    text after the table) into ``out_dir``.
+
+    A rewrite keeps the hand-written notes of the file it replaces (:func:`hand_notes`) after the
+    new content, so rerunning a benchmark does not drop what was written about earlier runs."""
     out = pathlib.Path(out_dir or RESULTS_DIR)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / f"{name}.csv", out / f"{name}.md"
+    notes = hand_notes(md_path)
     with open(csv_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -68,7 +90,11 @@ def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object
     lines = [intro.rstrip(), "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
-    md_path.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n" + "".join(sec if sec.endswith("\n") else sec + "\n" for sec in sections)
+    if any(line.startswith(NOTES_HEADING) for line in text.splitlines()):
+        raise ValueError(f"a generated section of {md_path.name} starts a line with {NOTES_HEADING!r}, "
+                         "which marks the hand-written notes: name it otherwise")
+    md_path.write_text(text + ("\n" + notes if notes else ""))
     return csv_path, md_path
 
 

@@ -388,9 +388,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         "per trial. 95% Wilson intervals on the average over all objects. PNG: estimation_sr.png.", "",
         "## Table I: success rate per object and placement", "",
     ])
-    write_table("estimation", header, rows, intro, out)
-    md = out / "estimation.md"
-    text = md.read_text()
+    text = ""  # the sections after Table I
     if abl_rows:
         text += ("\n## Table III: ablations (all objects pooled; per placement only the (object, seed) trials "
                  "that every row ran, so the rows are paired)\n\n")
@@ -410,7 +408,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         for r in timing:
             text += f"| {r['object']} | {r['n']} | " + " | ".join(
                 f"{r.get(k, float('nan')):.{2 if k == 'sim_motion_s' else 0}f}" for k in keys) + " |\n"
-    md.write_text(text)
+    _, md = write_table("estimation", header, rows, intro, out, sections=[text] if text else [])
     if values:
         bar_chart(out / "estimation_sr.png", placements, main_methods, values, cis,
                   "Estimation SR by placement (95% CI), " + ", ".join(objs))

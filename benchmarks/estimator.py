@@ -217,8 +217,6 @@ def main(argv: list[str] | None = None) -> None:
         "p90); 'setup s' = estimator construction (per-part data from the disk cache when present, numba "
         "kernels from their cache).",
     ])
-    csv_path, md_path = write_table("estimator", header, summary, intro, out)
-
     # extra sections: per-stage timing, feature-size bins, misses
     lines = ["", "## Time per stage (ms, median over views)", "",
              "| part | " + " | ".join(STAGES) + " | total |", "|" + "---|" * (len(STAGES) + 2)]
@@ -252,8 +250,7 @@ def main(argv: list[str] | None = None) -> None:
                          f"{r['entropy']:.2f} |")
     pngs = sorted(p.name for p in out.glob("estimator_entropy_*.png"))
     lines += ["", "Plots: " + ", ".join(f"`{p}`" for p in pngs), ""]
-    with open(md_path, "a") as f:
-        f.write("\n".join(lines))
+    csv_path, md_path = write_table("estimator", header, summary, intro, out, sections=["\n".join(lines)])
     with open(out / "estimator_views.csv", "w", newline="") as f:
         keys = [k for k in all_rows[0] if k != "view_dir_rest"]
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
