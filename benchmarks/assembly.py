@@ -85,8 +85,10 @@ def _setup(method_name: str, job: dict):
 #: 28.2-28.4 of 30 mm, one at 27.9 failed; archive/assembly_v8*.md). 10: the first tracking
 #: view is searched at more camera distances when the nominal one sees too little of the socket
 #: (``PegInHoleConfig.tracking_standoffs``; seed 21's socket was never tracked by any wrist-camera
-#: method: archive/assembly_v9*.md).
-RESULTS_VERSION = 10
+#: method: archive/assembly_v9*.md). 11: that wider search only for the view chosen after the
+#: carry (before it, the nominal distance; v10 took 52 cm views before the carry that the
+#: hand then hid the peg from: seeds 36, 54; archive/assembly_v10*.md).
+RESULTS_VERSION = 11
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

@@ -83,13 +83,14 @@ def test_perfect_pose_insertion_succeeds(env):
     assert info["peak_force"] < SeatTolerance().max_force
 
 
-@pytest.mark.parametrize("seed", [2])
+@pytest.mark.parametrize("seed", [14, 2, 36])
 def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env, seed):
-    """Seed 2: every view the camera can reach before the carry, at every tracking distance, sees
-    <= 20 % of the socket (the arm over the pick area blocks the others); the env carries first
-    (with the camera parked at home, where the carry cannot hit it), re-chooses the view, and the
-    insertion starts with the socket in view and succeeds. (Seed 14 was such a case at the
-    nominal 45 cm alone; from 52 cm it is seen before the carry, see the next test.)"""
+    """Seeds 14, 2 and 36: every view the camera can reach before the carry sees <= 20 % of the
+    socket (the arm over the pick area blocks the others); the env carries first (seed 2: with the
+    camera parked at home, where the carry cannot hit it), re-chooses the view, and the insertion
+    starts with the socket in view and succeeds. Before the carry only the nominal camera
+    distance is searched: seed 36 has a 52 cm view there that the visibility prediction for the
+    hover configuration rates well, but after the real carry the hand hid the peg from it."""
     info = _insert(env, None, seed=seed)
     view = info["tracking_view"]
     assert view["order"].startswith("carry first (the camera-first view saw"), view
@@ -97,15 +98,15 @@ def test_socket_hidden_from_the_camera_first_view_is_seen_after_the_carry(env, s
     assert info["socket_ever_tracked"] and info["is_success"], info["failure_cause"]
 
 
-@pytest.mark.parametrize("seed", [21, 14])
-def test_a_socket_seen_well_only_from_farther_is_tracked(env, seed):
+def test_a_socket_seen_well_only_from_farther_is_tracked(env):
     """Seed 21: the socket lies far out on the table; at the nominal 45 cm no reachable view with a
     free path sees more than 17 % of it past the hovering hand, before or after the carry, so the
     socket was never tracked ("socket out of view", for every wrist-camera method and the
-    true-pose reference). Seed 14: at 45 cm only after the carry. The view search goes on to the
-    other ``tracking_standoffs`` and tracks from farther away."""
-    info = _insert(env, None, seed=seed)
+    true-pose reference). After the carry the view search goes on to the other
+    ``tracking_standoffs`` and tracks from farther away."""
+    info = _insert(env, None, seed=21)
     view = info["tracking_view"]
+    assert view["order"].startswith("carry first (the camera-first view saw"), view
     assert view["socket_visibility"] >= env.unwrapped.task.min_socket_visibility, view
     assert f"{env.unwrapped.task.tracking_standoffs[0] * 100:.0f} cm away" not in view["view"], view
     assert info["socket_ever_tracked"] and info["is_success"], (info["failure_cause"], view)

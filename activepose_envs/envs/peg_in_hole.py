@@ -100,7 +100,8 @@ class PegInHoleConfig:
     carry_hover: float = 0.07  # m: the carry ends with the peg tip this far above the nominal hole mouth
     survey_standoff: float = 0.45  # m: the wrist camera's view of peg and socket during the pick
     #: m: camera distances of the first insertion-tracking view, searched in turn (the next only
-    #: when the earlier ones give no view that sees enough of both peg and socket)
+    #: when the earlier ones give no view that sees enough of both peg and socket); the view
+    #: chosen before the carry uses the first only (a poor one sends the carry first)
     tracking_standoffs: tuple[float, ...] = (0.45, 0.38, 0.52)
     #: below this visible fraction of the socket in the camera-first tracking view, the peg is
     #: carried first and the view chosen again (the arm over the pick area may block the others)
@@ -415,20 +416,21 @@ class PegInHoleEnv(EstimationEnv):
         self.data.qpos[a + 3: a + 7] = wxyz
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _tracking_view(self, T_world_est: NDArray) -> dict[str, Any]:
+    def _tracking_view(self, T_world_est: NDArray, standoffs: tuple[float, ...] | None = None) -> dict[str, Any]:
         """After the lift: the first tracking view of the insertion. Of an azimuth x
         elevation grid (aimed between the peg's hover pose and the socket's nominal pose), the
         reachable view, with a collision-free joint path, that sees the most of the peg past
         the hand in the hover configuration (:meth:`_transfer_configs`) and of the socket.
-        The grid is searched at the camera distances of ``tracking_standoffs`` in turn: the
-        next distance only when no view found so far sees ``min_socket_visibility`` of the
-        socket and ``min_visible_fraction`` of the peg (a socket far out on the table can be
-        reachable only from nearer, or visible past the hand only from farther). Visibility is
-        ray-cast on the simulated scene; the robot can compute the same from its own arm model
-        and its estimate of the peg."""
+        The grid is searched at the camera distances ``standoffs`` (default
+        ``tracking_standoffs``) in turn: the next distance only when no view found so far sees
+        ``min_socket_visibility`` of the socket and ``min_visible_fraction`` of the peg (a socket
+        far out on the table can be reachable only from nearer, or visible past the hand only
+        from farther). Visibility is ray-cast on the simulated scene; the robot can compute the
+        same from its own arm model and its estimate of the peg."""
         task = self.task
+        standoffs = tuple(task.tracking_standoffs if standoffs is None else standoffs)
         scored: list[tuple[float, Any, str, float, float]] = []
-        for standoff in task.tracking_standoffs:
+        for standoff in standoffs:
             scored += self._score_tracking_views(T_world_est, standoff)
             scored.sort(key=lambda c: -c[0])
             found = self._first_free_view(scored)
@@ -436,7 +438,7 @@ class PegInHoleEnv(EstimationEnv):
                 continue
             path, (_, _, text, sock, peg) = found
             if (sock >= task.min_socket_visibility and peg >= task.min_visible_fraction) \
-                    or standoff == task.tracking_standoffs[-1]:
+                    or standoff == standoffs[-1]:
                 self._move_sensing(path)
                 return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
         return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
@@ -641,7 +643,9 @@ class PegInHoleEnv(EstimationEnv):
                 # views that would see it can be blocked by the arm still over the pick area);
                 # the camera waits where it was, or at home if the carry would hit it there.
                 q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
-                view = self._tracking_view(T_world_est)
+                # before the carry: the nominal distance only (the hover configuration it predicts
+                # visibility for is not reached yet; a poor view sends the carry first instead)
+                view = self._tracking_view(T_world_est, self.task.tracking_standoffs[:1])
                 q_first = self.data.qpos[self.ids.sensing_qpos].copy()
                 configs = self._transfer_configs(T_world_est)
 
