@@ -28,7 +28,11 @@ same crop for every draw, so it cannot predict which way a noise draw tips the e
 the columns say how much of the label is noise: the fraction of draws whose entropy label
 differs from the first draw's ("label flips"), the AUROC that the estimator's *own* entropy
 from an independent draw reaches against the first draw's labels ("ceiling" columns: what
-the estimator itself achieves on the same task with a different noise sample), and the
+the estimator itself achieves on the same task with a different noise sample), the
+"image-only oracle" (each view's own rate of the label over the R redraws, used as the score
+against the first draw's label: what the best possible image-only assessor, which can know no
+more than a view's probability of being ambiguous or wrong, would reach; estimated from R draws,
+so slightly below it), and the
 assessor's AUROC against noise-averaged labels (mean H over the 1 + R draws >= threshold;
 wrong in at least half of the draws) and against the estimator's labels on the view's
 noise-free depth (one more estimate per view).  95% intervals of the single-draw AUROCs are
@@ -47,6 +51,7 @@ import pathlib
 import sys
 import tempfile
 import time
+import warnings
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -198,8 +203,8 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
     entropy/wrong ``H0``/``W0``, the redraws ``Hr``/``Wr`` (views x draws) and the noise-free
     estimates ``Hc``/``Wc`` (NaN = no valid estimate)."""
     nan = float("nan")
-    undefined = {k: nan for k in ("flips", "ceil_ent", "ceil_wrong", "auroc_ent_avg", "auroc_wrong_rate",
-                                  "auroc_ent_clean", "auroc_wrong_clean")}
+    undefined = {k: nan for k in ("flips", "ceil_ent", "ceil_wrong", "oracle_ent", "oracle_wrong", "auroc_ent_avg",
+                                  "auroc_wrong_rate", "auroc_ent_clean", "auroc_wrong_clean")}
     y0, w0 = H0 >= threshold, np.asarray(W0, bool)
     flips, ce, cw = [], [], []
     for r in range(Hr.shape[1]):
@@ -219,8 +224,17 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
     ok = ~np.isnan(Hc)
     yc, wc, pc = Hc[ok] >= threshold, Wc[ok] > 0.5, p[ok]
     ce_ok, cw_ok = [c for c in ce if not np.isnan(c)], [c for c in cw if not np.isnan(c)]
+    # the image-only oracle: each view's own rate of the label over the redraws (what a model that
+    # sees only the view could at best know: its probability of the label) against the first draw's
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no valid redraw: NaN
+        r_ent = np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1)
+        r_wrong = np.nanmean(Wr, axis=1)
+    ok_e, ok_w = ~np.isnan(r_ent), ~np.isnan(r_wrong)
     return {"flips": float(np.mean(flips)), "ceil_ent": float(np.mean(ce_ok)) if ce_ok else nan,
             "ceil_wrong": float(np.mean(cw_ok)) if cw_ok else nan,
+            "oracle_ent": auroc(r_ent[ok_e & y0], r_ent[ok_e & ~y0]),
+            "oracle_wrong": auroc(r_wrong[ok_w & w0], r_wrong[ok_w & ~w0]),
             "auroc_ent_avg": auroc(p[y_avg], p[~y_avg]), "auroc_wrong_rate": auroc(p[w_rate], p[~w_rate]),
             "auroc_ent_clean": auroc(pc[yc], pc[~yc]), "auroc_wrong_clean": auroc(pc[wc], pc[~wc])}
 
@@ -372,7 +386,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             row.insert(7, float("nan"))
         row[6:6] = [f"{ci_ent[0]:.2f}-{ci_ent[1]:.2f}", f"{ci_wrong[0]:.2f}-{ci_wrong[1]:.2f}", nc["flips"],
-                    nc["ceil_ent"], nc["ceil_wrong"], nc["auroc_ent_avg"], nc["auroc_wrong_rate"],
+                    nc["ceil_ent"], nc["ceil_wrong"], nc["oracle_ent"], nc["oracle_wrong"], nc["auroc_ent_avg"], nc["auroc_wrong_rate"],
                     nc["auroc_ent_clean"], nc["auroc_wrong_clean"]]
         if args.env_views > 0:
             envv = env_views(part, est, args.env_views)
@@ -391,7 +405,8 @@ def main(argv: list[str] | None = None) -> None:
         # the table after every part, so an interrupted run still leaves its finished rows
         header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
                   "95% CI entropy", "95% CI wrong", "label flips (noise redraw)", "ceiling entropy (H, other draw)",
-                  "ceiling wrong (H, other draw)", "AUROC entropy (noise-avg label)", "AUROC wrong (rate >= 0.5)",
+                  "ceiling wrong (H, other draw)",
+                  "image-only oracle entropy", "image-only oracle wrong", "AUROC entropy (noise-avg label)", "AUROC wrong (rate >= 0.5)",
                   "AUROC entropy (noise-free label)", "AUROC wrong (noise-free)",
                   "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
                   "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
@@ -426,7 +441,10 @@ def main(argv: list[str] | None = None) -> None:
             "label flips = fraction of redraws whose entropy label differs from the first draw's; ceiling = AUROC of "
             "the estimator's own H from an independent draw against the first draw's labels (what the estimator "
             "itself reaches with another noise sample; the crop an image model sees is identical in every draw); "
-            "noise-avg label = mean H over all draws >= threshold; wrong rate = wrong in >= half the draws; "
+            "image-only oracle = AUROC of each view's own rate of the label over the redraws (its probability of "
+            "being ambiguous / wrong, which is all a model that sees only the view can know) against the first "
+            "draw's labels: what the best image-only assessor would reach (estimated from the redraws, so a little "
+            "below it); noise-avg label = mean H over all draws >= threshold; wrong rate = wrong in >= half the draws; "
             "noise-free label = the estimator's H (and top-1 error) on the same view's depth without noise. "
             "95% CI: percentile bootstrap over views (2,000 resamples).",
             "",

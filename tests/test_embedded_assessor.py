@@ -143,6 +143,18 @@ def test_benchmark_noise_ceiling_columns():
     assert half["flips"] == pytest.approx(0.5) and half["ceil_ent"] < 0.75
     nan_draw = noise_columns(p, H0, W0, np.full((40, 1), np.nan), np.full((40, 1), np.nan), H0, W0, 0.15)
     assert np.isnan(nan_draw["ceil_ent"])  # no valid redraw: undefined, not 0 or 1
+    assert np.isnan(nan_draw["oracle_wrong"])
+    # the image-only oracle scores each view by its own label rate over the redraws: redraws that
+    # repeat the first draw make it perfect; a view that is wrong in one redraw of two ranks between
+    assert same["oracle_ent"] == 1.0 and same["oracle_wrong"] == 1.0
+    W1 = W0.copy()
+    W1[:5] = 1.0  # five right views are wrong in the second redraw: rate 0.5, below the wrong views' 1
+    mixed = noise_columns(p, H0, W0, np.column_stack([H0, H0]), np.column_stack([W0, W1]), H0, W0, 0.15)
+    assert mixed["oracle_wrong"] == 1.0  # still ranks every wrong view above every right one
+    W2 = np.zeros(40)
+    W2[:5] = 1.0  # every wrong view right in both redraws, five right views wrong in one
+    worse = noise_columns(p, H0, W0, np.column_stack([H0, H0]), np.column_stack([np.zeros(40), W2]), H0, W0, 0.15)
+    assert worse["oracle_wrong"] == pytest.approx(0.5 * 20 / 25)  # the wrong views tie with the 20 never wrong
     lo, hi = bootstrap_auroc(p, H0 >= 0.15)
     assert lo <= auroc(p[H0 >= 0.15], p[H0 < 0.15]) <= hi and hi - lo < 0.3
     assert np.isnan(bootstrap_auroc(p, np.zeros(40, bool))[0])
