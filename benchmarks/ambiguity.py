@@ -21,7 +21,7 @@ The ``env`` columns repeat AUROC and ECE on ``--env-views`` crops of the real wr
 the whole workcell rendered, the images the NBV agent's assessor actually judges, labelled the
 same way from the estimator's estimate on that observation (wrong: > 5 mm or > 5 deg from the
 true pose, the env's success rule).
-**Sensor-noise ceiling** (``--noise-draws R``, default 3): every held-out view is estimated
+**Sensor-noise ceiling** (``--noise-draws R``, default 5): every held-out view is estimated
 again on R fresh draws of the D435 depth noise (:meth:`ViewSampler.redraw_noise`: the same
 pose, the identical RGB crop, only the depth noise differs).  An image-only model sees the
 same crop for every draw, so it cannot predict which way a noise draw tips the estimate;
@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--env-views", type=int, default=40,
                     help="real wrist-camera crops per part from Estimation-v0 (0: skip the env columns)")
-    ap.add_argument("--noise-draws", type=int, default=3,
+    ap.add_argument("--noise-draws", type=int, default=5,
                     help="extra depth-noise draws per held-out view for the sensor-noise ceiling (0: skip)")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="load cached embedded models (default: train afresh)")
