@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="library names or CAD paths (default: library + L-bracket + hex bar)")
     ap.add_argument("--assessor", choices=["embedded", "vlm"], default="embedded")
     ap.add_argument("--views", type=int, default=300,
-                    help="held-out evaluation views per part (default 300: a 95%% AUROC interval of about +-0.04)")
+                    help="held-out evaluation views per part (default 300: 95%% AUROC intervals of about +-0.03-0.05)")
     ap.add_argument("--train-views", type=int, default=None, help="override EmbeddedConfig.n_views")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--env-views", type=int, default=40,
