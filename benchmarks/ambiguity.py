@@ -226,8 +226,8 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
     ce_ok, cw_ok = [c for c in ce if not np.isnan(c)], [c for c in cw if not np.isnan(c)]
     # the image-only oracle: each view's own rate of the label over the redraws (what a model that
     # sees only the view could at best know: its probability of the label) against the first draw's
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no valid redraw: NaN
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no valid redraw: NaN (mean of nothing)
         r_ent = np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1)
         r_wrong = np.nanmean(Wr, axis=1)
     ok_e, ok_w = ~np.isnan(r_ent), ~np.isnan(r_wrong)
