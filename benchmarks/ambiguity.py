@@ -380,6 +380,8 @@ def main(argv: list[str] | None = None) -> None:
                auroc(H[wrong], H[~wrong]), ece, float(p.mean()), float(y.mean()), lat_ms, lat_ms / 12, train_s,
                float(model.info.get("fit_s", float("nan"))), bool(model.info.get("canonical_from_cache", False)),
                round(load, 1), int(model.info.get("n_crops", 0))]
+        if args.assessor == "embedded" and cfg.view_state:
+            row += [*_hand_only_variant(part, est, model, cfg, crops, y, wrong), float(getattr(model, "state_weight", 0.0))]
         if None not in fv:
             fv = np.asarray(fv, bool)
             row.insert(7, auroc(p[~fv], p[fv]))
@@ -411,6 +413,8 @@ def main(argv: list[str] | None = None) -> None:
                   "(ref: AUROC of H for wrong)", "AUROC feature hidden", "ECE", "mean p_amb", "ambiguous rate",
                   "ms/call (M=12) median", "ms/crop", "train s", "of which fit s", "canonical views cached",
                   "load avg (train)", "train crops"]
+        if args.assessor == "embedded" and cfg.view_state:
+            header += ["hand-only AUROC entropy label", "hand-only AUROC estimator wrong", "geometry stage weight"]
         if args.env_views > 0:
             header += ["env views", "env ambiguous", "env top-1 wrong", "env AUROC entropy label",
                        "env AUROC estimator wrong", "env ECE"]
@@ -451,7 +455,10 @@ def main(argv: list[str] | None = None) -> None:
             f"Embedded model (per part, self-supervised): n_views={cfg.n_views}, label_threshold="
             f"{cfg.label_threshold}, label_softness={cfg.label_softness}, error_label={cfg.error_label} "
             f"(error_tol={cfg.error_tol}), feature_sets={list(cfg.feature_sets)}, l2_grid={list(cfg.l2_grid)}, "
-            f"calib_folds={cfg.calib_folds}; see policies/assessors/embedded.py.",
+            f"calib_folds={cfg.calib_folds}, view_state={cfg.view_state} (state_l2={cfg.state_l2}); see "
+            "policies/assessors/embedded.py and view_state.py. 'hand-only' columns: the same training crops fitted "
+            "with view_state=False (the hand-feature logistic model alone, the default before 2026-12-18); geometry "
+            "stage weight: the stacking weight of the geometry stage's logit (0: not fitted or dropped).",
         ])
         if stacked is not None:
             intro += ("\n\n'+CNN' columns: the same part's model with the optional polar CNN stacked on the hand "
@@ -487,7 +494,7 @@ def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) 
     td = getattr(model, "training_data", None)
     t0 = time.perf_counter()
     if td is not None:
-        m = fit_from_crops(td.crops, td.entropies, ccfg, seed=ccfg.seed)
+        m = fit_from_crops(td.crops, td.entropies, ccfg, seed=ccfg.seed, states=td.states)
         m.save(cache_path(part, ccfg, est))
     else:
         m = EmbeddedAssessor.for_part(part, est, ccfg)
@@ -500,6 +507,23 @@ def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) 
             "auroc_ent_avg": nc["auroc_ent_avg"], "auroc_wrong_rate": nc["auroc_wrong_rate"],
             "ece": reliability(p, y.astype(float))[0], "ms_call": call_latency_ms(m, crops), "fit_s": fit_s,
             "cnn_weight": m.cnn_weight}
+
+
+def _hand_only_variant(part, est, model, cfg, crops, y, wrong) -> tuple[float, float]:
+    """AUROC (entropy label, wrong) of the hand-feature model alone (``view_state=False``: the default
+    before the geometry stage), refitted on ``model``'s training crops when it was trained in this
+    run, else loaded from the cache or trained."""
+    from policies.assessors.embedded import EmbeddedAssessor, cache_path, fit_from_crops
+
+    hcfg = dataclasses.replace(cfg, view_state=False)
+    td = getattr(model, "training_data", None)
+    if td is not None:
+        m = fit_from_crops(td.crops, td.entropies, hcfg, seed=hcfg.seed)
+        m.save(cache_path(part, hcfg, est))
+    else:
+        m = EmbeddedAssessor.for_part(part, est, hcfg)
+    q = np.asarray(m.assess(crops), float)
+    return auroc(q[y], q[~y]), auroc(q[wrong], q[~wrong])
 
 
 def _latency_table(objects: list[str], cfg, args: argparse.Namespace, out: pathlib.Path) -> None:

@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> None:
         for n in sorted(set(args.sizes)):
             idx = np.r_[rnd[:n], can]  # the random views are kept in the order the rng drew them
             t1 = time.perf_counter()
-            model = fit_from_crops(td.crops[idx], td.entropies[idx], base, seed=base.seed)
+            model = fit_from_crops(td.crops[idx], td.entropies[idx], base, seed=base.seed,
+                                   states=None if td.states is None else td.states[idx])
             fit_s = time.perf_counter() - t1
             p = np.asarray(model.assess(crops), float)
             ce, cw = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)

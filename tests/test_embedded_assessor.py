@@ -107,17 +107,82 @@ def test_bad_input_raises(trained, bad):
 
 def test_judgement_does_not_depend_on_a_quarter_turn_of_the_camera(trained, labelled_views):
     """The camera roll is random, so p_amb must not depend on it: a 90/180/270-degree roll of
-    the crop gives the same p_amb (the features are exactly invariant to quarter turns, up to
-    float rounding in the summed histograms)."""
+    the crop gives the same p_amb.  The features are invariant to quarter turns up to float
+    rounding and the pixel grid of the polar orientation histogram (its bins move by <= 2 % of
+    their spread across the training crops); the geometry stage's perception weighs them more than
+    the hand-feature model does, so p_amb agrees to 1e-3 (measured: <= 2.2e-4), not to 1e-4."""
     model = trained[2]
     crops = np.concatenate(labelled_views)[:6]
     p = model.assess(crops)
     for k in (1, 2, 3):
-        np.testing.assert_allclose(model.assess(np.ascontiguousarray(np.rot90(crops, k, axes=(1, 2)))), p, atol=1e-4)
+        np.testing.assert_allclose(model.assess(np.ascontiguousarray(np.rot90(crops, k, axes=(1, 2)))), p, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def flange_geometry(tmp_path_factory):
+    """A flange model with the geometry stage (enough views to fit it), and held-out views with their state."""
+    from policies.assessors.view_state import state_row
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path_factory.mktemp("cache_flange")))
+    part = make_part("flange")
+    est = RenderCompareEstimator(part)
+    model = EmbeddedAssessor.for_part(part, est, EmbeddedConfig(n_views=160, canonical_K=8, seed=0))
+    rng = np.random.default_rng(777)
+    crops, states = [], []
+    with ViewSampler(part) as vs:
+        for _ in range(40):
+            v = vs.sample(rng)
+            if v.mask_pixels >= 50:
+                crops.append(object_crop(v.obs.rgb, v.obs.mask))
+                states.append(state_row(v))
+    yield part, est, model, np.stack(crops), np.stack(states)
+    mp.undo()
+
+
+def test_geometry_stage_reads_the_view_state(flange_geometry):
+    """The geometry stage is fitted by default, and on views it was not trained on its perception
+    recovers what the renderer knows: the camera's elevation and whether the notch shows."""
+    from benchmarks.ambiguity import auroc
+
+    part, est, model, crops, states = flange_geometry
+    assert model.state is not None and model.state_weight > 0, model.info
+    assert model.info["state_views"] >= 100 and "feature_visible" in model.state.names
+    read = model.predicted_state(crops)
+    assert np.corrcoef(read["elevation"] * 90.0, states[:, 4])[0, 1] > 0.9
+    vis = states[:, 1] > 0.5
+    assert 0 < vis.sum() < len(vis)
+    assert auroc(read["feature_visible"][vis], read["feature_visible"][~vis]) > 0.8
+    # the stacked judgement survives the cache (same p_amb after a reload), and quarter turns
+    again = EmbeddedAssessor.for_part(part, est, EmbeddedConfig(n_views=160, canonical_K=8, seed=0))
+    assert again.from_cache and again.state is not None
+    np.testing.assert_allclose(again.assess(crops), model.assess(crops))
+    np.testing.assert_allclose(model.assess(np.ascontiguousarray(np.rot90(crops[:4], 1, axes=(1, 2)))),
+                               model.assess(crops[:4]), atol=1e-3)
+    # off: the hand-feature model alone, under its own cache key
+    off = dataclasses.replace(EmbeddedConfig(n_views=160, canonical_K=8, seed=0), view_state=False)
+    assert cache_path(part, off, est) != again.cache_path
+
+
+def test_geometry_stage_input_checks(flange_geometry, tmp_path):
+    from policies.assessors.embedded import fit_from_crops
+
+    part, est, model, crops, states = flange_geometry
+    H = np.linspace(0.0, 0.5, len(crops))
+    with pytest.raises(ValueError, match="states must be"):
+        fit_from_crops(crops, H, EmbeddedConfig(), states=states[:, :4])
+    # a cache entry whose geometry stage does not match its features is not loaded (retrain)
+    model.save(tmp_path / "m.npz")
+    z = dict(np.load(tmp_path / "m.npz"))
+    z["state/W"] = z["state/W"][:-3]
+    np.savez(tmp_path / "bad.npz", **z)
+    assert EmbeddedAssessor.load(tmp_path / "bad.npz", model.config) is None
+    assert EmbeddedAssessor.load(tmp_path / "m.npz", model.config) is not None
 
 
 @pytest.mark.parametrize("kwargs", [dict(exemplars="nope"), dict(n_views=-1), dict(label_softness=-0.1),
-                                    dict(feature_sets=("hog",)), dict(feature_sets=())])
+                                    dict(feature_sets=("hog",)), dict(feature_sets=()), dict(state_l2=(1.0,)),
+                                    dict(state_l2=(0.0, 10.0))])
 def test_bad_config_raises(kwargs):
     with pytest.raises(ValueError):
         EmbeddedConfig(**kwargs)

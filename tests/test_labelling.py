@@ -30,7 +30,15 @@ def test_two_processes_label_the_same_views_as_one(peg, monkeypatch):
     np.testing.assert_array_equal(one.crops, two.crops)
     np.testing.assert_array_equal(one.entropy, two.entropy)
     np.testing.assert_array_equal(one.wrong, two.wrong)
+    np.testing.assert_array_equal(one.state, two.state)  # the renderer's view state travels with the labels
     assert one.crops.shape[1:] == (224, 224, 3) and one.crops.dtype == np.uint8
+    # the state rows: rest pose, twin-rule visibility, feature / mask pixels, elevation, standoff
+    assert one.state.shape == (len(one.index), 6)
+    settings = labelling.SamplerSettings()
+    assert np.all(one.state[:, 0] >= 0) and set(np.unique(one.state[:, 1])) <= {0.0, 1.0}
+    assert np.all(one.state[:, 3] >= 20) and np.all(one.state[:, 2] <= one.state[:, 3])
+    assert np.all((one.state[:, 4] >= settings.elevation_deg[0] - 1e-6) & (one.state[:, 4] <= settings.elevation_deg[1] + 1e-6))
+    assert np.all((one.state[:, 5] >= settings.standoff_m[0] - 1e-9) & (one.state[:, 5] <= settings.standoff_m[1] + 1e-9))
     # view i is the same view whatever else is labelled (its own generator): a prefix is a prefix
     head = label_training_views(part, est, 8, seed=3, workers=1)
     np.testing.assert_array_equal(head.crops, one.crops[:len(head.index)])

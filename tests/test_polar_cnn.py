@@ -101,8 +101,33 @@ def test_stacked_assessor_saves_loads_and_stays_roll_invariant(tmp_path):
 
 
 def test_default_config_key_is_unchanged_by_the_option():
-    """The CNN is opt-in: the default model's cache key is the one it had before the option
-    existed (no retraining for users), and the CNN variant has its own key."""
+    """The CNN is opt-in and has its own key; the default model's key is pinned, so that users
+    retrain only when the defaults change on purpose, and the hand-feature model alone keeps the
+    key it had before the CNN and the geometry stage existed (its cached models stay valid)."""
     assert EmbeddedConfig().cnn is None
-    assert EmbeddedConfig().digest() == "24ac29c8dbd253a3"  # change only with a deliberate change of the defaults
+    # change only with a deliberate change of the defaults (2026-12-18: the geometry stage, view_state);
+    # the hand-feature model alone keeps the key it always had
+    assert EmbeddedConfig().digest() == "5068c26d5039e671"
+    assert EmbeddedConfig(view_state=False).digest() == "24ac29c8dbd253a3"
     assert EmbeddedConfig(cnn=PolarCNNConfig()).digest() != EmbeddedConfig().digest()
+
+
+def test_cnn_geometry_stage_and_hand_model_stack_together(tmp_path):
+    """With view states given, the CNN variant stacks three logits (hand features, geometry stage,
+    CNN) on the CNN's held-out fold, and all three survive a save/load round trip."""
+    crops, labels = _disk_crops(80, np.random.default_rng(7))
+    H = np.where(labels > 0, 0.6, 0.02)
+    # a state the image shows: "rest pose" 1 when the notch is there (its size: feature pixels)
+    states = np.column_stack([labels, labels, 400 * labels, np.full(80, 20000.0), np.linspace(10, 85, 80),
+                              np.full(80, 0.4)])
+    cfg = EmbeddedConfig(cnn=QUICK)
+    m = fit_from_crops(crops, H, cfg, seed=0, states=states)
+    assert m.cnn is not None and m.state is not None, m.info
+    assert m.info["state_weight"] == m.state_weight and m.info["cnn_weight"] == m.cnn_weight
+    test, tl = _disk_crops(20, np.random.default_rng(8))
+    p = m.assess(test)
+    assert np.all((p >= 0) & (p <= 1)) and auroc(p[tl > 0], p[tl < 1]) > 0.9
+    m.save(tmp_path / "m.npz")
+    again = EmbeddedAssessor.load(tmp_path / "m.npz", cfg)
+    assert again is not None and again.state is not None and again.cnn is not None
+    np.testing.assert_allclose(again.assess(test), p, atol=1e-9)

@@ -40,6 +40,20 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
    on out-of-fold decision values (``calib_folds``-fold, grouped by view so augmented
    copies never straddle folds) so that ``tau = 0.5`` is a meaningful threshold.
 
+5. **The geometry stage** (``view_state``, on by default; :mod:`~policies.assessors.view_state`):
+   the renderer also knows each training view's *state* -- rest pose, whether the
+   symmetry-breaking feature shows (twin rule), its depth pixels, elevation, standoff, size.
+   Linear models read that state from the same standardised features, and a logistic model on
+   the predicted state and its pairwise products (ambiguity is a nonlinear function of it: a
+   feature stops resolving in depth below some elevation, but only on the face it is on)
+   judges ambiguity.  Its out-of-fold logit is stacked with the hand-feature model's by one
+   logistic fit on both (replacing Platt scaling; a non-positive weight drops the stage).  On
+   150 validation views per part (seed 7000 + i) it raised AUROC entropy / wrong from
+   0.876 / 0.822 to 0.897 / 0.851 (bolt plate), 0.917 / 0.854 to 0.950 / 0.887 (flange) and
+   0.958 / 0.970 to 0.983 / 0.988 (keyed shaft), peg and hex bar unchanged within 0.01;
+   ``benchmarks/results/ambiguity.md`` has the held-out numbers.  It adds < 1 ms per call and
+   2-7 s of fitting.
+
 **Optional polar CNN** (``EmbeddedConfig(cnn=PolarCNNConfig())``, :mod:`~policies.assessors.polar_cnn`):
 a small CNN on the crop in polar coordinates about its centre (exactly invariant to quarter turns,
 trained from scratch in ~20 s) learns from the same labelled crops of folds 1.. of the
@@ -76,9 +90,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .polar_cnn import PolarCNN, PolarCNNConfig, train_polar_cnn
+from .view_state import ViewStateModel, empty_states, fit_view_state
 
 # 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
-# (a model with the optional polar CNN is saved in the same format, with its weights added)
+# (a model with the optional polar CNN or the geometry stage is saved in the same format, with
+# their arrays added; both change the config's digest, so an entry is never read as the other)
 CACHE_VERSION = 4
 #: = activepose_envs.perception.crops.CROP_SIZE, object_crop's size (not imported here: importing
 #: activepose_envs.perception loads the estimator and MuJoCo, which this module only needs to train)
@@ -113,6 +129,15 @@ class EmbeddedConfig:
         l2_grid: candidate L2 strengths (on standardised features).
         calib_folds: folds for the out-of-fold decisions used to choose L2 and fit Platt scaling.
         standoff_m / elevation_deg: the ViewSampler ranges of the training views.
+        view_state: also fit the geometry stage (:mod:`~policies.assessors.view_state`): linear
+            models read each training view's rendered state (rest pose, twin-rule feature
+            visibility, feature pixels, elevation, standoff, size) from the image features, and
+            a logistic model on the predicted state and its pairwise products judges ambiguity;
+            its logit is stacked with the hand-feature model's on out-of-fold decisions.  Off:
+            the hand-feature model alone (the model of sessions before 2026-12-18).
+        state_l2: L2 strengths (on standardised features / predicted state) of the geometry
+            stage's perception and judgement models (picked on validation views, seed 7000 + i,
+            not on the benchmark's held-out views; the AUROCs are flat within 0.3-3 / 3-30).
         cnn: also train the polar CNN (:mod:`~policies.assessors.polar_cnn`) on the same labelled
             crops and stack it with the hand-feature model (``PolarCNNConfig()``); ``None``
             (default): the hand-feature model alone; ignored by the 2+2 exemplar ablations.
@@ -139,6 +164,8 @@ class EmbeddedConfig:
     calib_folds: int = 4
     standoff_m: tuple[float, float] = (0.3, 0.5)
     elevation_deg: tuple[float, float] = (10.0, 85.0)
+    view_state: bool = True
+    state_l2: tuple[float, float] = (1.0, 10.0)
     cnn: PolarCNNConfig | None = None
     label_workers: int | None = None
 
@@ -149,6 +176,8 @@ class EmbeddedConfig:
             raise ValueError("n_views must be >= 0")
         if self.label_workers is not None and self.label_workers < 1:
             raise ValueError(f"label_workers must be >= 1 (or None: the machine's cores), got {self.label_workers}")
+        if len(self.state_l2) != 2 or min(self.state_l2) <= 0:
+            raise ValueError(f"state_l2 must be two positive L2 strengths (perception, judgement), got {self.state_l2!r}")
         if self.label_softness < 0:
             raise ValueError(f"label_softness must be >= 0 (0 = hard labels), got {self.label_softness}")
         unknown = [f for f in self.feature_sets if f not in FEATURE_SETS]
@@ -161,6 +190,9 @@ class EmbeddedConfig:
         d.pop("label_workers")
         if d["cnn"] is None:
             d.pop("cnn")  # the hand-feature model keeps the key it had before the CNN option existed
+        if not d["view_state"]:
+            d.pop("view_state")  # ... and before the geometry stage existed
+            d.pop("state_l2")
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -498,6 +530,8 @@ class TrainingData:
     crops: NDArray[np.uint8]
     entropies: NDArray[np.float64]
     source: NDArray[np.int64]  # 0 = random view, 1 = canonical view
+    #: (n, 6) rendered view state (:data:`~policies.assessors.view_state.STATE_COLUMNS`; NaN: canonical view)
+    states: NDArray[np.float64] | None = None
 
 
 class EmbeddedAssessor:
@@ -515,9 +549,12 @@ class EmbeddedAssessor:
 
     def __init__(self, mean: NDArray, scale: NDArray, coef: NDArray, platt: tuple[float, float],
                  config: EmbeddedConfig = EmbeddedConfig(), info: dict | None = None, constant: float | None = None,
-                 columns: NDArray | None = None, cnn: PolarCNN | None = None, cnn_weight: float = 0.0):
+                 columns: NDArray | None = None, cnn: PolarCNN | None = None, cnn_weight: float = 0.0,
+                 state: ViewStateModel | None = None, state_weight: float = 0.0):
         self.cnn = cnn
         self.cnn_weight = float(cnn_weight)
+        self.state = state
+        self.state_weight = float(state_weight)
         self.columns = None if columns is None else np.asarray(columns, dtype=np.int64)
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)
@@ -536,11 +573,22 @@ class EmbeddedAssessor:
         """The hand-feature model's logit per crop (uncalibrated; :meth:`assess` combines it with the CNN's)."""
         return self._hand_decision(crop_features(crops))
 
-    def _hand_decision(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _standardised(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.columns is not None:
             X = X[:, self.columns]
-        X = (X - self.mean) / self.scale
-        return X @ self.coef[:-1] + self.coef[-1]
+        return (X - self.mean) / self.scale
+
+    def _hand_decision(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        Xs = self._standardised(X)
+        return Xs @ self.coef[:-1] + self.coef[-1]
+
+    def predicted_state(self, crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> dict[str, NDArray[np.float64]]:
+        """The geometry stage's reading of each crop's view state (name -> (M,) values: rest-pose and
+        feature-visibility probabilities, log feature pixels, elevation / 90 deg, ...); ``{}`` without one."""
+        if self.state is None:
+            return {}
+        P = self.state.predict_state(self._standardised(crop_features(crops)))
+        return {name: P[:, j] for j, name in enumerate(self.state.names)}
 
     def assess(self, crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> NDArray[np.float64]:
         """(M,) calibrated p_amb for (M, 224, 224, 3) uint8 crops; ``ValueError`` on bad input."""
@@ -553,7 +601,10 @@ class EmbeddedAssessor:
         else:
             a, b = self.platt
             X, gray = _features_and_gray(np.ascontiguousarray(arr))
-            z = a * self._hand_decision(X) + b
+            Xs = self._standardised(X)
+            z = a * (Xs @ self.coef[:-1] + self.coef[-1]) + b
+            if self.state is not None:
+                z = z + self.state_weight * self.state.decision(Xs)
             if self.cnn is not None:
                 z = z + self.cnn_weight * self.cnn.decision_from_gray(gray)
             out = np.clip(_sigmoid(z), 0.0, 1.0)
@@ -571,7 +622,9 @@ class EmbeddedAssessor:
                      info=np.array(json.dumps(self.info, default=str)), version=np.array(CACHE_VERSION),
                      cnn_weight=np.array(self.cnn_weight),
                      cnn_config=np.array(json.dumps(None if self.cnn is None else dataclasses.asdict(self.cnn.config))),
-                     **({} if self.cnn is None else {f"cnn/{k}": v for k, v in self.cnn.state_arrays().items()}))
+                     state_weight=np.array(self.state_weight),
+                     **({} if self.cnn is None else {f"cnn/{k}": v for k, v in self.cnn.state_arrays().items()}),
+                     **({} if self.state is None else {f"state/{k}": v for k, v in self.state.arrays().items()}))
         os.replace(tmp, path)
 
     @classmethod
@@ -587,9 +640,14 @@ class EmbeddedAssessor:
                 cnn_cfg["channels"] = tuple(cnn_cfg["channels"])
                 cnn = PolarCNN.from_arrays(PolarCNNConfig(**cnn_cfg),
                                            {k[4:]: z[k] for k in z.files if k.startswith("cnn/")})
+            state_keys = [k for k in z.files if k.startswith("state/")]
+            state = ViewStateModel.from_arrays({k[6:]: z[k] for k in state_keys}) if state_keys else None
+            if state is not None and state.W.shape[0] != len(z["mean"]) + 1:
+                return None  # a geometry stage of another feature set: retrain
             m = cls(z["mean"], z["scale"], z["coef"], tuple(z["platt"]), config, json.loads(str(z["info"])),
                     None if np.isnan(c) else c, None if int(z["columns"][0]) < 0 else z["columns"],
-                    cnn, float(z["cnn_weight"]) if cnn is not None else 0.0)
+                    cnn, float(z["cnn_weight"]) if cnn is not None else 0.0,
+                    state, float(z["state_weight"]) if state is not None else 0.0)
         except (OSError, KeyError, ValueError, TypeError):
             return None  # damaged entry: retrain
         m.from_cache = True
@@ -674,10 +732,19 @@ def _rot90_augment(crops: NDArray[np.uint8]) -> NDArray[np.uint8]:
 
 
 def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: EmbeddedConfig = EmbeddedConfig(),
-                   seed: int = 0) -> EmbeddedAssessor:
+                   seed: int = 0, states: NDArray[np.float64] | None = None) -> EmbeddedAssessor:
     """Fit the logistic model + Platt scaling on labelled crops (labels: ``H >= label_threshold``,
-    soft targets per ``config.label_softness``)."""
+    soft targets per ``config.label_softness``).
+
+    ``states`` (n, 6): each crop's rendered view state (:func:`~policies.assessors.view_state.state_row`;
+    NaN rows: unknown, e.g. canonical views).  With ``config.view_state`` and enough views of known
+    state (:data:`~policies.assessors.view_state.MIN_VIEWS`) the geometry stage is fitted and stacked
+    with the hand-feature model; without ``states`` the model is the hand-feature one alone."""
     Hs = np.asarray(entropies, dtype=float)
+    if states is not None:
+        states = np.asarray(states, dtype=float)
+        if states.shape != (len(Hs), 6):
+            raise ValueError(f"states must be (n, 6) rows of view state for the n = {len(Hs)} crops, got {states.shape}")
     y0 = (Hs >= config.label_threshold).astype(float)
     if config.label_softness > 0:
         t0 = _sigmoid((Hs - config.label_threshold) / config.label_softness)
@@ -737,6 +804,25 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
     coef = _fit_logreg((X - mean) / scale, t, l2, _balanced_weights(y))
     info.update(feature_set=fs, l2=l2, oof_logloss=float(ll), platt=[a, b])
+    zh_all = z[:n]  # the original crops' out-of-fold decisions (augmented copies follow them)
+    state, state_weight, zs_all = None, 0.0, None
+    if config.view_state and states is not None:
+        t_state = time.perf_counter()
+        Xs0 = (X_all[:n, cols] - mean) / scale  # the original crops (augmented copies carry no new state)
+        fitted = fit_view_state(Xs0, states, t0, y0, fold, *config.state_l2)
+        if fitted is not None:
+            state, zs_all = fitted
+            info.update(state_targets=list(state.names), state_fit_s=time.perf_counter() - t_state,
+                        state_views=int((~np.isnan(states[:, 0])).sum()))
+            # stack the two out-of-fold decisions (replaces the hand model's Platt scaling); with
+            # the CNN, the three are stacked on its held-out fold below
+            ah, as_, bs = _fit_logreg(np.column_stack([zh_all, zs_all]), _platt_targets(y0), 1.0)
+            if as_ <= 0:  # the geometry stage adds nothing the hand model lacks (e.g. almost no positives)
+                info.update(state_dropped=f"non-positive stacking weight {as_:.3f}")
+                state, zs_all = None, None
+            elif config.cnn is None:
+                a, b, state_weight = float(ah), float(bs), float(as_)
+                info.update(platt=[a, b], state_weight=state_weight)
     cnn, cnn_weight = None, 0.0
     if config.cnn is not None:
         # The CNN learns from the views of folds 1.. and is stacked with the hand model on fold 0:
@@ -747,12 +833,16 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
         held = fold == 0
         cnn = train_polar_cnn(crops[~held], t0[~held], config.cnn, seed=seed)
         zc = cnn.decision(crops[held])
-        zh = z[:n][held]  # the original crops' out-of-fold decisions (augmented copies follow them)
-        ah, ac, b = _fit_logreg(np.column_stack([zh, zc]), _platt_targets(y0[held]), 1.0)
-        a, b, cnn_weight = float(ah), float(b), float(ac)
+        cols_ = [zh_all[held], zc] if state is None else [zh_all[held], zs_all[held], zc]
+        w_ = _fit_logreg(np.column_stack(cols_), _platt_targets(y0[held]), 1.0)
+        a, cnn_weight, b = float(w_[0]), float(w_[-2]), float(w_[-1])
+        if state is not None:
+            state_weight = float(w_[1])
+            info.update(state_weight=state_weight)
         info.update(platt=[a, b], cnn_weight=cnn_weight, cnn_fit_s=time.perf_counter() - t_cnn,
                     cnn_train_crops=int((~held).sum()), stack_crops=int(held.sum()))
-    return EmbeddedAssessor(mean, scale, coef, (a, b), config, info, columns=cols, cnn=cnn, cnn_weight=cnn_weight)
+    return EmbeddedAssessor(mean, scale, coef, (a, b), config, info, columns=cols, cnn=cnn, cnn_weight=cnn_weight,
+                            state=state, state_weight=state_weight)
 
 
 def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -> EmbeddedAssessor:
@@ -763,6 +853,7 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
     cv = canonical_views(part, estimator, CanonicalConfig(K=config.canonical_K))
     rng = np.random.default_rng(config.seed)
     wrong = np.zeros(0, dtype=bool)
+    states = None
     if config.exemplars == "canonical":
         idx = np.r_[cv.U, cv.A]
         crops, H = cv.crops[idx], np.r_[np.zeros(len(cv.U)), np.ones(len(cv.A))]
@@ -776,7 +867,11 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
         crops, H = cv.crops[idx], np.r_[np.zeros(len(lo)), np.ones(len(hi))]
         src = np.ones(len(idx), dtype=np.int64)
     else:
-        crops, H, wrong = render_training_views(part, estimator, config.n_views, config.seed, config)
+        from .labelling import label_training_views
+
+        res = label_training_views(part, estimator, config.n_views, config.seed, _sampler_settings(config),
+                                   workers=config.label_workers)
+        crops, H, wrong, states = res.crops, res.entropy, res.wrong, res.state
         if config.error_label:
             # a missed pose is labelled ambiguous (just above the threshold when its H is lower)
             H = np.where(wrong, np.maximum(H, config.label_threshold + 2 * config.label_softness + 0.05), H)
@@ -786,19 +881,20 @@ def train_embedded(part, estimator, config: EmbeddedConfig = EmbeddedConfig()) -
             crops = np.concatenate([crops, cv.crops[ok]])
             H = np.r_[H, cv.entropies[ok]]
             src = np.r_[src, np.ones(int(ok.sum()), dtype=np.int64)]
+            states = np.concatenate([states, empty_states(int(ok.sum()))])
             # (A is labelled ambiguous, U unambiguous, even where the threshold would disagree)
             Hc = cv.entropies.astype(float).copy()
             Hc[cv.A] = np.maximum(Hc[cv.A], config.label_threshold)
             Hc[cv.U] = np.minimum(Hc[cv.U], 0.0)
             H[len(H) - int(ok.sum()):] = Hc[ok]
     t_fit = time.perf_counter()
-    model = fit_from_crops(crops, H, config, seed=config.seed)
+    model = fit_from_crops(crops, H, config, seed=config.seed, states=states)
     EmbeddedAssessor.trainings += 1
     model.train_s = time.perf_counter() - t0
     model.info.update(part=getattr(part, "name", "?"), train_s=model.train_s, fit_s=time.perf_counter() - t_fit,
                       n_wrong=int(wrong.sum()) if config.exemplars == "all" else 0,
                       canonical_from_cache=bool(cv.from_cache), n_canonical=int((src == 1).sum()))
-    model.training_data = TrainingData(crops, H, src)
+    model.training_data = TrainingData(crops, H, src, states)
     return model
 
 

@@ -2,7 +2,8 @@
 
 Each training view of :class:`~policies.assessors.embedded.EmbeddedAssessor` costs one render
 (~25 ms) and one run of the render-and-compare estimator (~140 ms with its two threads): the
-estimator's entropy and its top-1 error are the labels.  That is the whole training cost, so
+estimator's entropy and its top-1 error are the labels, and the renderer's state of the view
+(:func:`~policies.assessors.view_state.state_row`) is kept with them for the geometry stage.  That is the whole training cost, so
 :func:`label_training_views` spreads the views over ``workers`` processes (one estimator
 thread each; two processes label ~25 % more views per second on two cores than one process
 with two estimator threads, measured in the module's benchmark notes in ambiguity.md).
@@ -44,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .embedded import CROP_SIZE
+from .view_state import STATE_COLUMNS, state_row
 
 #: environment variable that sets the default number of labelling processes
 WORKERS_ENV = "ACTIVEPOSE_LABEL_WORKERS"
@@ -78,10 +80,14 @@ class LabelledCrops:
     crops: NDArray[np.uint8]  #: (n, 224, 224, 3) object-centred crops
     entropy: NDArray[np.float64]  #: the estimator's normalised entropy per view
     wrong: NDArray[np.bool_]  #: top-1 estimate off the rendered pose by more than the tolerance
+    #: (n, 6) the renderer's ground truth of each view (:data:`~policies.assessors.view_state.STATE_COLUMNS`:
+    #: rest pose, twin-rule feature visibility, feature and mask pixels, elevation, standoff)
+    state: NDArray[np.float64]
 
     @classmethod
     def empty(cls) -> "LabelledCrops":
-        return cls(np.zeros(0, np.int64), np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.uint8), np.zeros(0), np.zeros(0, bool))
+        return cls(np.zeros(0, np.int64), np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.uint8), np.zeros(0), np.zeros(0, bool),
+                   np.zeros((0, len(STATE_COLUMNS))))
 
     @classmethod
     def concat(cls, parts: list["LabelledCrops"]) -> "LabelledCrops":
@@ -92,7 +98,8 @@ class LabelledCrops:
         idx = np.concatenate([p.index for p in parts])
         order = np.argsort(idx, kind="stable")
         return cls(idx[order], np.concatenate([p.crops for p in parts])[order],
-                   np.concatenate([p.entropy for p in parts])[order], np.concatenate([p.wrong for p in parts])[order])
+                   np.concatenate([p.entropy for p in parts])[order], np.concatenate([p.wrong for p in parts])[order],
+                   np.concatenate([p.state for p in parts])[order])
 
 
 def view_rng(seed: int, index: int) -> np.random.Generator:
@@ -149,11 +156,11 @@ def iter_labelled(part, estimator, indices, seed: int, settings: SamplerSettings
 
 def label_in_process(part, estimator, indices, seed: int, settings: SamplerSettings) -> LabelledCrops:
     """Label the training views ``indices`` here (no worker processes)."""
-    rows = [(i, c, h, w) for i, c, h, w, _, _ in iter_labelled(part, estimator, indices, seed, settings)]
+    rows = [(i, c, h, w, state_row(v)) for i, c, h, w, v, _ in iter_labelled(part, estimator, indices, seed, settings)]
     if not rows:
         return LabelledCrops.empty()
-    i, c, h, w = zip(*rows)
-    return LabelledCrops(np.asarray(i, np.int64), np.stack(c), np.asarray(h, float), np.asarray(w, bool))
+    i, c, h, w, st = zip(*rows)
+    return LabelledCrops(np.asarray(i, np.int64), np.stack(c), np.asarray(h, float), np.asarray(w, bool), np.stack(st))
 
 
 def _single_thread(estimator: Any):
@@ -262,7 +269,7 @@ def _collect(proc: subprocess.Popen, k: int, out: pathlib.Path, err: pathlib.Pat
     if rc == 0 and out.is_file():
         try:
             with np.load(out) as z:
-                return LabelledCrops(z["index"], z["crops"], z["entropy"], z["wrong"]), ""
+                return LabelledCrops(z["index"], z["crops"], z["entropy"], z["wrong"], z["state"]), ""
         except (OSError, KeyError, ValueError) as exc:
             return None, f"labelling worker {k} wrote an unreadable result ({exc})"
     tail = err.read_text(errors="replace")[-2000:] if err.is_file() else ""
@@ -281,7 +288,7 @@ def _worker_main(job_path: str, out_path: str) -> None:
     owner = pathlib.Path(out_path).stem.removeprefix("out")
     res = label_in_process(job["part"], est, claimed_views(claims, job["n"], owner=owner), job["seed"], job["settings"])
     tmp = pathlib.Path(out_path).with_suffix(".partial.npz")
-    np.savez(tmp, index=res.index, crops=res.crops, entropy=res.entropy, wrong=res.wrong,
+    np.savez(tmp, index=res.index, crops=res.crops, entropy=res.entropy, wrong=res.wrong, state=res.state,
              seconds=time.perf_counter() - t0)
     os.replace(tmp, out_path)  # the parent never reads a half-written file
 
