@@ -87,10 +87,13 @@ def _setup(method_name: str, job: dict):
 #: (``PegInHoleConfig.tracking_standoffs``; seed 21's socket was never tracked by any wrist-camera
 #: method: archive/assembly_v9*.md). 11: that wider search only for the view chosen after the
 #: carry (before it, the nominal distance; v10 took 52 cm views before the carry that the
-#: hand then hid the peg from: seeds 36, 54; archive/assembly_v10*.md).
-RESULTS_VERSION = 11
+#: hand then hid the peg from: seeds 36, 54; archive/assembly_v10*.md). 12: the embedded
+#: assessor's geometry stage (``EmbeddedConfig.view_state``, on by default): the methods whose
+#: estimation asks the assessor (Random-NBV, ActivePose and its variants) are rerun; the others
+#: keep their version 11 trials.
+RESULTS_VERSION = 12
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
-METHOD_VERSIONS: dict[str, int] = {}
+METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11}
 
 
 def version_of(method: str) -> int:

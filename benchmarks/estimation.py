@@ -184,10 +184,11 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 #: renders lit like the workcell (v1 trials: the ObjectScene lighting bug, archived in
 #: results/archive/). 3: the embedded assessor is trained on 840 views (was 360): every method
 #: but Fixed-View asks it (the stop rule p_amb < tau), so they are rerun; Fixed-View's version 2
-#: trials still stand (:data:`CARRIED`).
-RESULTS_VERSION = 3
+#: trials still stand (:data:`CARRIED`). 4: the embedded assessor's geometry stage
+#: (``EmbeddedConfig.view_state``, on by default): again every method but Fixed-View is rerun.
+RESULTS_VERSION = 4
 #: Earlier versions whose trials of these methods still stand (nothing they run changed since).
-CARRIED: dict[int, tuple[str, ...]] = {2: ("fixed_view",)}
+CARRIED: dict[int, tuple[str, ...]] = {2: ("fixed_view",), 3: ("fixed_view",)}
 
 
 def current_record(r: dict) -> dict | None:

@@ -62,11 +62,11 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     assert current_record({"version": 1, "methods": {"fixed_view": {}}}) is None
     now = {"version": RESULTS_VERSION, "methods": {"activepose": {}}}
     assert current_record(now) is now
-    # Table V: version 8 changed every method's insertion, so no method carries earlier trials;
-    # a method listed in METHOD_VERSIONS would take that version instead
+    # Table V: version 12 (the assessor's geometry stage) reruns the methods whose estimation asks
+    # the assessor; those that never ask it (Fixed-View, the oracle) keep their version 11 trials
     from benchmarks import assembly
 
-    assert assembly.METHOD_VERSIONS == {}
-    assert version_of("activepose") == version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == ASM_V
+    assert version_of("activepose") == version_of("random_nbv+pose_servo") == version_of("activepose_cnn") == ASM_V
+    assert version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == 11 < ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
     assert version_of("fixed_view+pose_servo") == 4 and version_of("activepose") == ASM_V
