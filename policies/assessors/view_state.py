@@ -160,7 +160,7 @@ def fit_view_state(Xs: NDArray[np.float64], states: NDArray[np.float64], t: NDAr
     judged from their predicted state but teach the perception nothing); ``t`` soft targets,
     ``y`` hard labels, ``fold`` the assessor's calibration folds (0 .. k-1).  Returns the model
     fitted on all rows and its out-of-fold logits (n,) for stacking, or ``None`` when too few
-    rows have a state (:data:`MIN_VIEWS`) or the labels have no contrast.
+    rows have a state (:data:`MIN_VIEWS`), the labels have no contrast or no state variable varies.
     """
     from .embedded import _balanced_weights, _fit_logreg
 
@@ -169,6 +169,8 @@ def fit_view_state(Xs: NDArray[np.float64], states: NDArray[np.float64], t: NDAr
     if known.sum() < MIN_VIEWS or len(np.unique(y)) < 2:
         return None
     T, binary, names = state_targets(S[known])
+    if T.shape[1] == 0:  # every state variable constant: nothing to perceive
+        return None
     Tfull = np.full((len(S), T.shape[1]), np.nan)
     Tfull[known] = T
     folds = np.unique(fold)
