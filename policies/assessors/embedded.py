@@ -50,19 +50,21 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
    logistic fit on both (replacing Platt scaling; a non-positive weight drops the stage).  On
    150 validation views per part (seed 7000 + i) it raised AUROC entropy / wrong from
    0.876 / 0.822 to 0.897 / 0.851 (bolt plate), 0.917 / 0.854 to 0.950 / 0.887 (flange) and
-   0.958 / 0.970 to 0.983 / 0.988 (keyed shaft), peg and hex bar unchanged within 0.01;
-   ``benchmarks/results/ambiguity.md`` has the held-out numbers.  It adds < 1 ms per call and
-   2-7 s of fitting.
+   0.958 / 0.970 to 0.983 / 0.988 (keyed shaft), peg and hex bar unchanged within 0.01.  On
+   the benchmark's 300 held-out views (``benchmarks/results/ambiguity.md``): bolt plate
+   0.869 / 0.842 -> 0.892 / 0.869, flange 0.900 / 0.853 -> 0.935 / 0.877, keyed shaft
+   0.959 / 0.969 -> 0.981 / 0.984, peg, hex bar and L-bracket within 0.005 (dropped on the
+   L-bracket, 2 ambiguous views).  It adds two small matrix products per call and 2-7 s of fitting.
 
 **Optional polar CNN** (``EmbeddedConfig(cnn=PolarCNNConfig())``, :mod:`~policies.assessors.polar_cnn`):
 a small CNN on the crop in polar coordinates about its centre (exactly invariant to quarter turns,
 trained from scratch in ~20 s) learns from the same labelled crops of folds 1.. of the
 calibration split, and one logistic fit on fold 0 of the two models' out-of-sample decisions
-stacks and calibrates them (``p = sigmoid(a z_hand + c z_cnn + b)``, replacing Platt scaling).
-Off by default: it raises held-out AUROC by 0.01-0.03 for every benchmarked part, but costs
-12.8-18.2 ms per M = 12 call on these two cores (the default: 5.6-7.8 ms; target 10 ms) and did
-not raise the estimation benchmark's success rate (``activepose_cnn`` in
-``benchmarks/results/estimation.md``: 79.2 / 55.0 % vs 84.2 / 55.8 %; ``ambiguity.md``).
+stacks and calibrates them (``p = sigmoid(a z_hand + s z_state + c z_cnn + b)``, replacing Platt
+scaling; ``s = 0`` without the geometry stage).  Off by default: stacked on the hand features
+alone it raised held-out AUROC by 0.01-0.03 for every benchmarked part, but with the geometry
+stage it adds nothing (``ambiguity.md``, '+CNN' columns), and it costs 12.8-18.2 ms per M = 12
+call on these two cores (the default: 5.4-8.7 ms; target 10 ms).
 
 The model (weights, feature scaler, Platt coefficients) is cached as
 ``$ACTIVEPOSE_CACHE_DIR/assessor/<part hash>-<config hash>.npz`` (default
@@ -141,8 +143,8 @@ class EmbeddedConfig:
         cnn: also train the polar CNN (:mod:`~policies.assessors.polar_cnn`) on the same labelled
             crops and stack it with the hand-feature model (``PolarCNNConfig()``); ``None``
             (default): the hand-feature model alone; ignored by the 2+2 exemplar ablations.
-            Stacked, held-out AUROC rises by 0.01-0.03 and training by 15-22 s, at 12.8-18.2 ms
-            per call instead of 5.6-7.8 (module docstring).
+            It costs 15-22 s more training and 12.8-18.2 ms per call instead of 5.4-8.7, and
+            adds no AUROC on top of the geometry stage (module docstring).
         label_workers: processes that render and label the training views
             (:func:`~policies.assessors.labelling.label_training_views`; ``None``:
             ``$ACTIVEPOSE_LABEL_WORKERS`` or the machine's cores, at most 8).  Every count gives
