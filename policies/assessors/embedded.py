@@ -54,7 +54,7 @@ run time -- so the NBV fusion ``S = lambda H + (1 - lambda) p_amb`` still combin
    the benchmark's 300 held-out views (``benchmarks/results/ambiguity.md``): bolt plate
    0.869 / 0.842 -> 0.892 / 0.869, flange 0.900 / 0.853 -> 0.935 / 0.877, keyed shaft
    0.959 / 0.969 -> 0.981 / 0.984, peg, hex bar and L-bracket within 0.005 (dropped on the
-   L-bracket, 2 ambiguous views).  It adds two small matrix products per call and 2-7 s of fitting.
+   L-bracket, 2 ambiguous views).  It adds two small matrix products per call; all fitting together takes ~2 s quiet.
 
 **Optional polar CNN** (``EmbeddedConfig(cnn=PolarCNNConfig())``, :mod:`~policies.assessors.polar_cnn`):
 a small CNN on the crop in polar coordinates about its centre (exactly invariant to quarter turns,
