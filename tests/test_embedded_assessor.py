@@ -15,15 +15,21 @@ from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig, cache_
 SMALL = EmbeddedConfig(n_views=60, canonical_K=8, seed=0)
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def _trained_in_own_cache(tmp_path_factory, name: str, config: EmbeddedConfig):
+    """(monkeypatch holding a fresh cache dir, part, estimator, model trained now for ``name``)."""
     mp = pytest.MonkeyPatch()
-    mp.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-    part = make_part("peg")
+    mp.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path_factory.mktemp(f"cache_{name}")))
+    part = make_part(name)
     est = RenderCompareEstimator(part)
     before = EmbeddedAssessor.trainings
-    model = EmbeddedAssessor.for_part(part, est, SMALL)
+    model = EmbeddedAssessor.for_part(part, est, config)
     assert EmbeddedAssessor.trainings == before + 1 and not model.from_cache
+    return mp, part, est, model
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    mp, part, est, model = _trained_in_own_cache(tmp_path_factory, "peg", SMALL)
     yield part, est, model
     mp.undo()
 
@@ -123,11 +129,8 @@ def flange_geometry(tmp_path_factory):
     """A flange model with the geometry stage (enough views to fit it), and held-out views with their state."""
     from policies.assessors.view_state import state_row
 
-    mp = pytest.MonkeyPatch()
-    mp.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path_factory.mktemp("cache_flange")))
-    part = make_part("flange")
-    est = RenderCompareEstimator(part)
-    model = EmbeddedAssessor.for_part(part, est, EmbeddedConfig(n_views=160, canonical_K=8, seed=0))
+    mp, part, est, model = _trained_in_own_cache(tmp_path_factory, "flange",
+                                                 EmbeddedConfig(n_views=160, canonical_K=8, seed=0))
     rng = np.random.default_rng(777)
     crops, states = [], []
     with ViewSampler(part) as vs:
