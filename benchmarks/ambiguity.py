@@ -487,18 +487,9 @@ def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) 
     """The model with the polar CNN stacked on the hand features (``cfg`` + ``cnn=PolarCNNConfig()``),
     fitted on ``model``'s training crops when it was trained in this run (else loaded from the cache
     or trained), cached, and scored on the same held-out views."""
-    from policies.assessors.embedded import EmbeddedAssessor, cache_path, fit_from_crops
     from policies.assessors.polar_cnn import PolarCNNConfig
 
-    ccfg = dataclasses.replace(cfg, cnn=PolarCNNConfig())
-    td = getattr(model, "training_data", None)
-    t0 = time.perf_counter()
-    if td is not None:
-        m = fit_from_crops(td.crops, td.entropies, ccfg, seed=ccfg.seed, states=td.states)
-        m.save(cache_path(part, ccfg, est))
-    else:
-        m = EmbeddedAssessor.for_part(part, est, ccfg)
-    fit_s = time.perf_counter() - t0 if td is not None else float("nan")
+    m, fit_s = _variant_model(part, est, model, dataclasses.replace(cfg, cnn=PolarCNNConfig()))
     p = np.asarray(m.assess(crops), float)
     nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
     ci_e, ci_w = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
@@ -509,19 +500,26 @@ def _stacked_variant(part, est, model, cfg, crops, H, y, wrong, Hr, Wr, Hc, Wc) 
             "cnn_weight": m.cnn_weight}
 
 
-def _hand_only_variant(part, est, model, cfg, crops, y, wrong) -> tuple[float, float]:
-    """AUROC (entropy label, wrong) of the hand-feature model alone (``view_state=False``: the default
-    before the geometry stage), refitted on ``model``'s training crops when it was trained in this
-    run, else loaded from the cache or trained."""
+def _variant_model(part, est, model, vcfg):
+    """(the part's model under config ``vcfg``, its fit seconds): refitted on ``model``'s training
+    crops (and view states) when ``model`` was trained in this run, and cached; else loaded from
+    the cache or trained (fit seconds NaN)."""
     from policies.assessors.embedded import EmbeddedAssessor, cache_path, fit_from_crops
 
-    hcfg = dataclasses.replace(cfg, view_state=False)
     td = getattr(model, "training_data", None)
-    if td is not None:
-        m = fit_from_crops(td.crops, td.entropies, hcfg, seed=hcfg.seed)
-        m.save(cache_path(part, hcfg, est))
-    else:
-        m = EmbeddedAssessor.for_part(part, est, hcfg)
+    if td is None:
+        return EmbeddedAssessor.for_part(part, est, vcfg), float("nan")
+    t0 = time.perf_counter()
+    m = fit_from_crops(td.crops, td.entropies, vcfg, seed=vcfg.seed, states=td.states)
+    fit_s = time.perf_counter() - t0
+    m.save(cache_path(part, vcfg, est))
+    return m, fit_s
+
+
+def _hand_only_variant(part, est, model, cfg, crops, y, wrong) -> tuple[float, float]:
+    """AUROC (entropy label, wrong) of the hand-feature model alone (``view_state=False``: the default
+    before the geometry stage), on the same training crops as ``model`` (:func:`_variant_model`)."""
+    m, _ = _variant_model(part, est, model, dataclasses.replace(cfg, view_state=False))
     q = np.asarray(m.assess(crops), float)
     return auroc(q[y], q[~y]), auroc(q[wrong], q[~wrong])
 

@@ -91,8 +91,9 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from .logistic import _balanced_weights, _fit_logreg, _platt, _platt_targets, _sigmoid
 from .polar_cnn import PolarCNN, PolarCNNConfig, train_polar_cnn
-from .view_state import ViewStateModel, empty_states, fit_view_state
+from .view_state import STATE_COLUMNS, ViewStateModel, empty_states, fit_view_state
 
 # 3: trained on ObjectScene crops lit like the workcell; 4: one generator per training view
 # (a model with the optional polar CNN or the geometry stage is saved in the same format, with
@@ -461,67 +462,6 @@ def _features_and_gray(arr: NDArray[np.uint8]) -> tuple[NDArray[np.float64], NDA
     return np.concatenate([polar, fmag, inten, *edges, stats, *pf, lbp], axis=1), g
 
 
-# ----------------------------------------------------------------------------- logistic model
-
-
-def _fit_logreg(X: NDArray, y: NDArray, l2: float, w: NDArray | None = None, max_iter: int = 50) -> NDArray:
-    """Weighted L2 logistic regression (bias unpenalised; ``y`` may be soft targets in [0, 1])
-    -> coefficients (F + 1,).  Damped Newton steps with backtracking: the problem is small
-    (a few hundred features and crops) and strictly convex, so this converges in ~10 steps,
-    far faster than a quasi-Newton solver on a busy machine."""
-    N, F = X.shape
-    w = np.ones(N) if w is None else np.asarray(w, dtype=float)
-    Xb = np.column_stack([X, np.ones(N)])
-    sw = w.sum()
-    reg = np.full(F + 1, l2 / N)
-    reg[F] = 0.0
-
-    def loss(beta: NDArray) -> float:
-        z = Xb @ beta
-        return float(np.sum(w * (np.logaddexp(0.0, z) - y * z)) / sw + 0.5 * beta @ (reg * beta))
-
-    beta = np.zeros(F + 1)
-    f = loss(beta)
-    for _ in range(max_iter):
-        p = _sigmoid(Xb @ beta)
-        grad = Xb.T @ (w * (p - y)) / sw + reg * beta
-        hess = (Xb * (w * p * (1 - p) / sw)[:, None]).T @ Xb + np.diag(reg + 1e-9)
-        step = np.linalg.solve(hess, grad)
-        t = 1.0
-        while True:
-            cand = beta - t * step
-            fc = loss(cand)
-            if fc <= f - 1e-4 * t * grad @ step or t < 1e-6:
-                break
-            t *= 0.5
-        beta, f_old, f = cand, f, fc
-        if f_old - f < 1e-9 * max(1.0, abs(f)):
-            break
-    return beta
-
-
-def _sigmoid(z: NDArray) -> NDArray:
-    return 0.5 * (1 + np.tanh(0.5 * np.asarray(z, dtype=float)))
-
-
-def _balanced_weights(y: NDArray) -> NDArray:
-    pos = max(y.sum(), 1e-9)
-    neg = max((1 - y).sum(), 1e-9)
-    return np.where(y > 0.5, 0.5 / pos, 0.5 / neg) * len(y)
-
-
-def _platt_targets(y: NDArray) -> NDArray:
-    """Platt's smoothed targets for hard labels ``y`` (keeps a separable calibration set finite)."""
-    n_pos, n_neg = y.sum(), (1 - y).sum()
-    return np.where(y > 0.5, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
-
-
-def _platt(z: NDArray, y: NDArray) -> tuple[float, float]:
-    """Platt scaling p = sigmoid(a z + b) with Platt's smoothed targets (a 2-parameter logistic fit)."""
-    ab = _fit_logreg(np.asarray(z, dtype=float)[:, None], _platt_targets(y), 0.0)
-    return float(ab[0]), float(ab[1])
-
-
 # ----------------------------------------------------------------------------- assessor
 
 
@@ -581,7 +521,9 @@ class EmbeddedAssessor:
         return (X - self.mean) / self.scale
 
     def _hand_decision(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        Xs = self._standardised(X)
+        return self._hand_logit(self._standardised(X))
+
+    def _hand_logit(self, Xs: NDArray[np.float64]) -> NDArray[np.float64]:
         return Xs @ self.coef[:-1] + self.coef[-1]
 
     def predicted_state(self, crops: Sequence[NDArray[np.uint8]] | NDArray[np.uint8]) -> dict[str, NDArray[np.float64]]:
@@ -604,7 +546,7 @@ class EmbeddedAssessor:
             a, b = self.platt
             X, gray = _features_and_gray(np.ascontiguousarray(arr))
             Xs = self._standardised(X)
-            z = a * (Xs @ self.coef[:-1] + self.coef[-1]) + b
+            z = a * self._hand_logit(Xs) + b
             if self.state is not None:
                 z = z + self.state_weight * self.state.decision(Xs)
             if self.cnn is not None:
@@ -745,8 +687,9 @@ def fit_from_crops(crops: NDArray[np.uint8], entropies: NDArray, config: Embedde
     Hs = np.asarray(entropies, dtype=float)
     if states is not None:
         states = np.asarray(states, dtype=float)
-        if states.shape != (len(Hs), 6):
-            raise ValueError(f"states must be (n, 6) rows of view state for the n = {len(Hs)} crops, got {states.shape}")
+        if states.shape != (len(Hs), len(STATE_COLUMNS)):
+            raise ValueError(f"states must be (n, {len(STATE_COLUMNS)}) rows of view state {STATE_COLUMNS} for the "
+                             f"n = {len(Hs)} crops, got {states.shape}")
     y0 = (Hs >= config.label_threshold).astype(float)
     if config.label_softness > 0:
         t0 = _sigmoid((Hs - config.label_threshold) / config.label_softness)

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from .logistic import _balanced_weights, _fit_logreg, _sigmoid
+
 #: the columns of a view-state row (:func:`state_row`)
 STATE_COLUMNS = ("stable_index", "feature_visible", "feature_pixels", "mask_pixels", "elevation_deg", "standoff_m")
 #: a rest pose becomes a perception target when at least this share of the training views rest in it
@@ -83,8 +85,7 @@ class ViewStateModel:
 
     def predict_state(self, Xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """(M, J) predicted state from standardised features ``Xs`` (M, F)."""
-        Z = Xs @ self.W[:-1] + self.W[-1]
-        return np.where(self.binary[None], _sigmoid(Z), Z)
+        return _perceive(self.W, self.binary, Xs)
 
     def decision(self, Xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """(M,) the judgement's logit from standardised features ``Xs``."""
@@ -133,9 +134,13 @@ def state_targets(states: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDA
     return T[:, keep], np.asarray(binary)[keep], tuple(n for n, k in zip(names, keep) if k)
 
 
-def _fit_perception(Xs: NDArray, T: NDArray, binary: NDArray, l2: float) -> NDArray:
-    from .embedded import _fit_logreg
+def _perceive(W: NDArray, binary: NDArray, Xs: NDArray) -> NDArray:
+    """Perception coefficients ``W`` applied to standardised features: probabilities for the binary targets."""
+    Z = Xs @ W[:-1] + W[-1]
+    return np.where(binary[None], _sigmoid(Z), Z)
 
+
+def _fit_perception(Xs: NDArray, T: NDArray, binary: NDArray, l2: float) -> NDArray:
     n, F = Xs.shape
     W = np.empty((F + 1, T.shape[1]))
     A = np.column_stack([Xs, np.ones(n)])
@@ -145,10 +150,6 @@ def _fit_perception(Xs: NDArray, T: NDArray, binary: NDArray, l2: float) -> NDAr
     for j in range(T.shape[1]):
         W[:, j] = _fit_logreg(Xs, T[:, j], l2) if binary[j] else np.linalg.solve(G, A.T @ T[:, j])
     return W
-
-
-def _sigmoid(z: NDArray) -> NDArray:
-    return 0.5 * (1 + np.tanh(0.5 * np.asarray(z, dtype=float)))
 
 
 def fit_view_state(Xs: NDArray[np.float64], states: NDArray[np.float64], t: NDArray, y: NDArray, fold: NDArray,
@@ -162,8 +163,6 @@ def fit_view_state(Xs: NDArray[np.float64], states: NDArray[np.float64], t: NDAr
     fitted on all rows and its out-of-fold logits (n,) for stacking, or ``None`` when too few
     rows have a state (:data:`MIN_VIEWS`), the labels have no contrast or no state variable varies.
     """
-    from .embedded import _balanced_weights, _fit_logreg
-
     S = np.asarray(states, dtype=float)
     known = ~np.isnan(S[:, 0])
     if known.sum() < MIN_VIEWS or len(np.unique(y)) < 2:
@@ -178,10 +177,8 @@ def fit_view_state(Xs: NDArray[np.float64], states: NDArray[np.float64], t: NDAr
     P = np.empty((len(S), T.shape[1]))
     for k in folds:
         tr = known & (fold != k)
-        Wk = _fit_perception(Xs[tr], Tfull[tr], binary, perception_l2)
         te = fold == k
-        Z = Xs[te] @ Wk[:-1] + Wk[-1]
-        P[te] = np.where(binary[None], _sigmoid(Z), Z)
+        P[te] = _perceive(_fit_perception(Xs[tr], Tfull[tr], binary, perception_l2), binary, Xs[te])
     mu, sd = P.mean(axis=0), P.std(axis=0) + 1e-9
     Q = _quad((P - mu) / sd)
     z = np.empty(len(S))
