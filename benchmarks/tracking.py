@@ -59,8 +59,10 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "expert":
         from policies.tracking.expert import ExpertConfig
 
+        rings = tuple(float(a) for a in job.get("expert_escape_rings", "").split(",") if a)
         return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
-                                                alternatives=job.get("expert_alternatives", "random")))
+                                                alternatives=job.get("expert_alternatives", "random"),
+                                                escape_rings_deg=rings))
     if method in DIFFUSION_METHODS:
         import torch
 
@@ -227,6 +229,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
     ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
                     help="expert: random alternative viewing directions, a fixed ring, or the ring score-weighted every step")
+    ap.add_argument("--expert-escape-rings", type=str, default="",
+                    help="expert (soft): comma-separated ring angles (deg) also scored when the view is blocked, "
+                         "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -263,8 +268,15 @@ def main(argv: list[str] | None = None) -> None:
         if "diffusion_paper" in methods and "diffusion" in methods and \
                 tracker_cfgs["diffusion"].trial_tag == tracker_cfgs["diffusion_paper"].trial_tag:
             ap.error("with these flags 'diffusion' is the paper's execution: drop 'diffusion_paper' from --methods")
+    try:  # the expert's options fail here, not in a worker process
+        from policies.tracking.expert import ExpertConfig
+        ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
+                     escape_rings_deg=tuple(float(a) for a in args.expert_escape_rings.split(",") if a.strip()))
+    except ValueError as e:
+        ap.error(f"--expert-*: {e}")
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
-                                      ("expert_alternatives", args.expert_alternatives))
+                                      ("expert_alternatives", args.expert_alternatives),
+                                      ("expert_escape_rings", args.expert_escape_rings))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
     expert_tag = "".join(f"|{v}" for v in expert_opts.values())
     def method_fields(m: str) -> tuple[str, dict]:

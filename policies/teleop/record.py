@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
                     help="the expert's alternative viewing directions: random, a fixed ring (deterministic), "
                          "or soft (the ring scored every step, score-weighted: labels continuous in the state)")
+    ap.add_argument("--expert-escape-rings", type=str, default="",
+                    help="soft expert: comma-separated ring angles (deg) also scored when the view is blocked, "
+                         "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
@@ -106,7 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     from policies.tracking import ScriptedExpert
     from policies.tracking.expert import ExpertConfig
 
-    expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives)
+    try:
+        rings = tuple(float(a) for a in args.expert_escape_rings.split(",") if a.strip())
+        expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
+                                  escape_rings_deg=rings)
+    except ValueError as e:
+        ap.error(f"--expert-escape-rings: {e}")
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = set(scenarios) - set(SCENARIO_IDS)

@@ -62,6 +62,10 @@ class ExpertConfig:
     ring_angle_deg: float = 25.0  # "ring"/"soft": angle between the current direction and each alternative
     soft_temperature: float = 0.2  # "soft": score scale of the weights exp((score - best) / temperature)
     soft_gain: float = 0.5  # "soft": share of the angle to the weighted direction turned per step
+    #: "soft": when less than ``min_visible`` of the part shows from the current direction, also score
+    #: rings this far (deg) around it (each of ``n_alternatives`` directions), so that a view blocked
+    #: by the manipulation arm is left for a clear one; () = off
+    escape_rings_deg: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.anticipation not in ("plan", "history"):
@@ -75,6 +79,10 @@ class ExpertConfig:
             raise ValueError(f"soft_gain must be in (0, 1], got {self.soft_gain}")
         if self.history_frames < 2:
             raise ValueError(f"history_frames must be >= 2 (a velocity needs two positions), got {self.history_frames}")
+        if any(not 0 < a < 180 for a in self.escape_rings_deg):
+            raise ValueError(f"escape_rings_deg must be angles in (0, 180) degrees, got {self.escape_rings_deg!r}")
+        if self.escape_rings_deg and self.alternatives != "soft":
+            raise ValueError("escape_rings_deg works with alternatives='soft' only (the others re-plan on min_visible)")
         if self.lookahead < 0:
             raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
 
@@ -134,14 +142,18 @@ class ScriptedExpert:
 
     def _score_direction(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray) -> float:
         """Visibility (privileged) of the part from direction ``d``, or -1 if unreachable."""
+        return self._score_and_visibility(d, p_cam_anchor, p_look)[0]
+
+    def _score_and_visibility(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray) -> tuple[float, float]:
+        """``(score, visible fraction)`` of direction ``d``; ``(-1, 0)`` if unreachable."""
         e = self.env
         cam = p_cam_anchor + self.config.standoff * d
         if cam[2] < 0.1:
-            return -1.0
+            return -1.0, 0.0
         T_wc = look_at(cam, p_look)
         res = e.camera_ik.solve(e.T_base_world @ T_wc, e.data.qpos)
         if not res.feasible:
-            return -1.0
+            return -1.0, 0.0
         q_save = e.data.qpos[e.ids.sensing_qpos].copy()
         e.data.qpos[e.ids.sensing_qpos] = res.q
         mujoco.mj_kinematics(e.model, e.data)
@@ -150,9 +162,9 @@ class ScriptedExpert:
         mujoco.mj_kinematics(e.model, e.data)
         # Prefer small joint motion (no arm reconfiguration) and the current direction.
         joint_move = float(np.linalg.norm(res.q - q_save))
-        return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir)
+        return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir), vis.visible_fraction
 
-    def _alternatives(self, d: NDArray) -> list[NDArray]:
+    def _alternatives(self, d: NDArray, angle_deg: float | None = None) -> list[NDArray]:
         """Candidate viewing directions around ``d`` (unit vectors, above the horizontal)."""
         cfg = self.config
         out = []
@@ -166,7 +178,7 @@ class ScriptedExpert:
         u = np.cross(d, [0.0, 0.0, 1.0])
         u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0, 0.0])
         w = np.cross(d, u)
-        ang = np.radians(cfg.ring_angle_deg)
+        ang = np.radians(cfg.ring_angle_deg if angle_deg is None else angle_deg)
         for i in range(cfg.n_alternatives):
             phi = 2 * np.pi * i / cfg.n_alternatives
             alt = np.cos(ang) * d + np.sin(ang) * (np.cos(phi) * u + np.sin(phi) * w)
@@ -181,7 +193,15 @@ class ScriptedExpert:
         with the scores, so nearby states give nearby labels."""
         cfg = self.config
         dirs = [d, *self._alternatives(d)]
-        s = np.array([self._score_direction(a, p_cam_anchor, p_look) for a in dirs])
+        sv = [self._score_and_visibility(a, p_cam_anchor, p_look) for a in dirs]
+        if cfg.escape_rings_deg and sv[0][1] < cfg.min_visible:
+            # blocked (the manipulation arm or hand in the line of sight): the near ring may be blocked
+            # as a whole, its weights then all alike and its mean the current direction; wider rings
+            # offer a way out, and a clear one dominates the weights
+            wide = [a for ang in cfg.escape_rings_deg for a in self._alternatives(d, ang)]
+            dirs += wide
+            sv += [self._score_and_visibility(a, p_cam_anchor, p_look) for a in wide]
+        s = np.array([x[0] for x in sv])
         w = np.exp((s - s.max()) / cfg.soft_temperature)
         m = (w[:, None] * np.asarray(dirs)).sum(axis=0)
         m = m / max(float(np.linalg.norm(m)), 1e-9)
