@@ -124,6 +124,38 @@ def test_soft_expert_labels_move_continuously_with_the_state():
     assert np.median(soft) < 4.0
 
 
+def _blocked_run(cfg: ExpertConfig, seed: int = 10001):
+    """The soft expert on circular motion of the peg (benchmarks.tracking's seed 10001): the
+    manipulation arm's wrist (link 7) sweeps into the line of sight at step ~95 and hides the part
+    completely, while directions 55-90 deg away see all of it (measured)."""
+    env = gym.make("ActivePose/TrackCircular-v0", object="peg")
+    expert = ScriptedExpert(env, cfg)
+    obs, info = env.reset(seed=seed)
+    expert.reset(obs, info)
+    blocked, steps = 0, 0
+    while True:
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        steps += 1
+        blocked = max(blocked, info["invalid_run"])
+        if term or trunc:
+            break
+    env.close()
+    return bool(info["is_success"]), steps, blocked
+
+
+def test_escape_rings_leave_a_view_blocked_by_the_manipulation_arm():
+    """Without escape rings the soft expert's whole 25-deg ring is hidden behind the arm, all its
+    weights alike, and it stays put until the pose is lost; with ``escape_rings_deg`` it scores
+    wider rings while blocked and turns to a clear view, keeping the part to the episode's end."""
+    soft = ExpertConfig(anticipation="history", alternatives="soft")
+    ok, steps, _ = _blocked_run(soft)
+    assert not ok and steps < 150, "the blocked episode no longer loses the part (the test cannot fail)"
+    ok, steps, blocked = _blocked_run(ExpertConfig(anticipation="history", alternatives="soft",
+                                                   escape_rings_deg=(55.0, 90.0)))
+    assert ok and steps == 200, f"lost the part at step {steps}"
+    assert blocked <= 10
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"anticipation": "oracle"}, "anticipation must be"),
     ({"alternatives": "grid"}, "alternatives must be"),
@@ -131,6 +163,8 @@ def test_soft_expert_labels_move_continuously_with_the_state():
     ({"soft_temperature": 0.0}, "soft_temperature must be > 0"),
     ({"soft_gain": 1.5}, "soft_gain must be in"),
     ({"lookahead": -0.1}, "lookahead must be >= 0"),
+    ({"alternatives": "soft", "escape_rings_deg": (0.0,)}, "escape_rings_deg must be angles"),
+    ({"alternatives": "ring", "escape_rings_deg": (55.0,)}, "alternatives='soft' only"),
 ])
 def test_bad_expert_config_is_explained(kwargs, match):
     with pytest.raises(ValueError, match=match):

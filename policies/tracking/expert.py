@@ -24,6 +24,12 @@ scores the ring *every* step and turns (by ``soft_gain`` of the angle) towards t
 ring and the current direction weighted by ``exp((score - best) / soft_temperature)``: no
 re-planning phase and no argmax, so a small change of the state changes the label a little (the
 ring's argmax jumps by centimetres where two directions tie); ~2.5x the scoring cost of "ring".
+A ring 25 deg around a view that the manipulation arm's wrist blocks is often blocked as a whole:
+all its weights are alike, their mean is the current direction and the soft expert stays put
+until the pose is lost (most of its failures in the circular and random scenarios).  With
+``escape_rings_deg`` (e.g. ``(55, 90)``) it also scores those wider rings whenever an occluder
+hides more than ``1 - min_visible`` of the part (not when the part is merely leaving the image:
+turning away then loses it), and a clear direction there dominates the weights.
 The camera looks at the object;
 motion per step is capped (smooth), and the env's IK executes it within the joint velocity
 limits.
@@ -62,9 +68,9 @@ class ExpertConfig:
     ring_angle_deg: float = 25.0  # "ring"/"soft": angle between the current direction and each alternative
     soft_temperature: float = 0.2  # "soft": score scale of the weights exp((score - best) / temperature)
     soft_gain: float = 0.5  # "soft": share of the angle to the weighted direction turned per step
-    #: "soft": when less than ``min_visible`` of the part shows from the current direction, also score
-    #: rings this far (deg) around it (each of ``n_alternatives`` directions), so that a view blocked
-    #: by the manipulation arm is left for a clear one; () = off
+    #: "soft": when something in front of the part hides more than ``1 - min_visible`` of it from the
+    #: current direction, also score rings this far (deg) around it (``n_alternatives`` directions
+    #: each), so that a view blocked by the manipulation arm is left for a clear one; () = off
     escape_rings_deg: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
@@ -144,16 +150,20 @@ class ScriptedExpert:
         """Visibility (privileged) of the part from direction ``d``, or -1 if unreachable."""
         return self._score_and_visibility(d, p_cam_anchor, p_look)[0]
 
-    def _score_and_visibility(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray) -> tuple[float, float]:
-        """``(score, visible fraction)`` of direction ``d``; ``(-1, 0)`` if unreachable."""
+    def _score_and_visibility(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray
+                              ) -> tuple[float, float, float]:
+        """``(score, visible fraction, occluded fraction)`` of direction ``d``; ``(-1, 0, 0)`` if unreachable.
+
+        The occluded fraction is the share of the part's front-facing surface that something in front
+        of it hides (the rest of what is not visible lies outside the image or the depth range)."""
         e = self.env
         cam = p_cam_anchor + self.config.standoff * d
         if cam[2] < 0.1:
-            return -1.0, 0.0
+            return -1.0, 0.0, 0.0
         T_wc = look_at(cam, p_look)
         res = e.camera_ik.solve(e.T_base_world @ T_wc, e.data.qpos)
         if not res.feasible:
-            return -1.0, 0.0
+            return -1.0, 0.0, 0.0
         q_save = e.data.qpos[e.ids.sensing_qpos].copy()
         e.data.qpos[e.ids.sensing_qpos] = res.q
         mujoco.mj_kinematics(e.model, e.data)
@@ -162,7 +172,8 @@ class ScriptedExpert:
         mujoco.mj_kinematics(e.model, e.data)
         # Prefer small joint motion (no arm reconfiguration) and the current direction.
         joint_move = float(np.linalg.norm(res.q - q_save))
-        return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir), vis.visible_fraction
+        occluded = sum(vis.blocked_by.values()) / max(vis.n_front, 1)
+        return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir), vis.visible_fraction, occluded
 
     def _alternatives(self, d: NDArray, angle_deg: float | None = None) -> list[NDArray]:
         """Candidate viewing directions around ``d`` (unit vectors, above the horizontal)."""
@@ -194,8 +205,8 @@ class ScriptedExpert:
         cfg = self.config
         dirs = [d, *self._alternatives(d)]
         sv = [self._score_and_visibility(a, p_cam_anchor, p_look) for a in dirs]
-        if cfg.escape_rings_deg and sv[0][1] < cfg.min_visible:
-            # blocked (the manipulation arm or hand in the line of sight): the near ring may be blocked
+        if cfg.escape_rings_deg and sv[0][2] > 1.0 - cfg.min_visible:
+            # occluded (the manipulation arm or hand in the line of sight): the near ring may be blocked
             # as a whole, its weights then all alike and its mean the current direction; wider rings
             # offer a way out, and a clear one dominates the weights
             wide = [a for ang in cfg.escape_rings_deg for a in self._alternatives(d, ang)]
