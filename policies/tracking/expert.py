@@ -27,9 +27,11 @@ ring's argmax jumps by centimetres where two directions tie); ~2.5x the scoring 
 A ring 25 deg around a view that the manipulation arm's wrist blocks is often blocked as a whole:
 all its weights are alike, their mean is the current direction and the soft expert stays put
 until the pose is lost (most of its failures in the circular and random scenarios).  With
-``escape_rings_deg`` (e.g. ``(55, 90)``) it also scores those wider rings whenever an occluder
-hides more than ``1 - min_visible`` of the part (not when the part is merely leaving the image:
-turning away then loses it), and a clear direction there dominates the weights.
+``escape_rings_deg`` (e.g. ``(55, 90)``) it also scores those wider rings whenever the
+manipulation arm hides more than ``1 - min_visible`` of the part, and a clear direction there
+dominates the weights.  Not when the part is merely leaving the image (turning away then loses
+it), nor behind the occlusion scenario's occluder (it passes by; waiting is better): measured on
+benchmarks.tracking's 320 trials, benchmarks/results/tracking.md.
 The camera looks at the object;
 motion per step is capped (smooth), and the env's IK executes it within the joint velocity
 limits.
@@ -46,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.geometry import axis_angle_to_matrix, look_at, make_pose, pose_to_vec9, rotation_log
+from activepose_envs.workcell import MANIP
 
 from .base import T_C_E
 
@@ -68,9 +71,9 @@ class ExpertConfig:
     ring_angle_deg: float = 25.0  # "ring"/"soft": angle between the current direction and each alternative
     soft_temperature: float = 0.2  # "soft": score scale of the weights exp((score - best) / temperature)
     soft_gain: float = 0.5  # "soft": share of the angle to the weighted direction turned per step
-    #: "soft": when something in front of the part hides more than ``1 - min_visible`` of it from the
+    #: "soft": when the manipulation arm hides more than ``1 - min_visible`` of the part from the
     #: current direction, also score rings this far (deg) around it (``n_alternatives`` directions
-    #: each), so that a view blocked by the manipulation arm is left for a clear one; () = off
+    #: each), so that a view blocked by the arm that carries the part is left for a clear one; () = off
     escape_rings_deg: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
@@ -111,6 +114,11 @@ class ScriptedExpert:
         self._k = 0
         self._resync = False
         self._past: deque[NDArray] = deque(maxlen=config.history_frames)
+        #: the manipulation arm's bodies (it carries the part, so its occlusion lasts; the
+        #: occlusion scenario's occluder passes by)
+        m = self.env.model
+        self._carrier_bodies = frozenset(
+            b for b in range(m.nbody) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(MANIP))
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         e = self.env
@@ -152,10 +160,11 @@ class ScriptedExpert:
 
     def _score_and_visibility(self, d: NDArray, p_cam_anchor: NDArray, p_look: NDArray
                               ) -> tuple[float, float, float]:
-        """``(score, visible fraction, occluded fraction)`` of direction ``d``; ``(-1, 0, 0)`` if unreachable.
+        """``(score, visible fraction, carrier-occluded fraction)`` of ``d``; ``(-1, 0, 0)`` if unreachable.
 
-        The occluded fraction is the share of the part's front-facing surface that something in front
-        of it hides (the rest of what is not visible lies outside the image or the depth range)."""
+        The carrier-occluded fraction is the share of the part's front-facing surface that the
+        manipulation arm (which carries it) hides; the rest of what is not visible is hidden by
+        other things (the occlusion scenario's occluder, which passes by) or outside the image."""
         e = self.env
         cam = p_cam_anchor + self.config.standoff * d
         if cam[2] < 0.1:
@@ -172,7 +181,7 @@ class ScriptedExpert:
         mujoco.mj_kinematics(e.model, e.data)
         # Prefer small joint motion (no arm reconfiguration) and the current direction.
         joint_move = float(np.linalg.norm(res.q - q_save))
-        occluded = sum(vis.blocked_by.values()) / max(vis.n_front, 1)
+        occluded = sum(n for b, n in vis.blocked_by.items() if b in self._carrier_bodies) / max(vis.n_front, 1)
         return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir), vis.visible_fraction, occluded
 
     def _alternatives(self, d: NDArray, angle_deg: float | None = None) -> list[NDArray]:
