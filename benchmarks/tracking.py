@@ -57,9 +57,9 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "world_camera":
         return WorldCameraPolicy()
     if method == "expert":
-        from policies.tracking.expert import ExpertConfig
+        from policies.tracking.expert import ExpertConfig, parse_escape_rings
 
-        rings = tuple(float(a) for a in job.get("expert_escape_rings", "").split(",") if a)
+        rings = parse_escape_rings(job.get("expert_escape_rings", ""))
         return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
                                                 alternatives=job.get("expert_alternatives", "random"),
                                                 escape_rings_deg=rings))
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
                     help="expert: random alternative viewing directions, a fixed ring, or the ring score-weighted every step")
     ap.add_argument("--expert-escape-rings", type=str, default="",
-                    help="expert (soft): comma-separated ring angles (deg) also scored when the view is blocked, "
+                    help="expert (soft): comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
                          "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
@@ -269,9 +269,9 @@ def main(argv: list[str] | None = None) -> None:
                 tracker_cfgs["diffusion"].trial_tag == tracker_cfgs["diffusion_paper"].trial_tag:
             ap.error("with these flags 'diffusion' is the paper's execution: drop 'diffusion_paper' from --methods")
     try:  # the expert's options fail here, not in a worker process
-        from policies.tracking.expert import ExpertConfig
+        from policies.tracking.expert import ExpertConfig, parse_escape_rings
         ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
-                     escape_rings_deg=tuple(float(a) for a in args.expert_escape_rings.split(",") if a.strip()))
+                     escape_rings_deg=parse_escape_rings(args.expert_escape_rings))
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),

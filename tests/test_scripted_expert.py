@@ -10,7 +10,7 @@ import pytest
 
 import activepose_envs  # noqa: F401
 from policies.tracking import ScriptedExpert
-from policies.tracking.expert import ExpertConfig
+from policies.tracking.expert import ExpertConfig, parse_escape_rings
 
 OBSERVABLE = ExpertConfig(anticipation="history", alternatives="ring")
 
@@ -169,3 +169,10 @@ def test_escape_rings_leave_a_view_blocked_by_the_manipulation_arm():
 def test_bad_expert_config_is_explained(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ExpertConfig(**kwargs)
+
+
+def test_escape_rings_parse_from_the_command_line():
+    assert parse_escape_rings("55, 90") == (55.0, 90.0)
+    assert parse_escape_rings("") == ()
+    with pytest.raises(ValueError, match="comma-separated angles in degrees"):
+        parse_escape_rings("55,ninety")

@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the expert's alternative viewing directions: random, a fixed ring (deterministic), "
                          "or soft (the ring scored every step, score-weighted: labels continuous in the state)")
     ap.add_argument("--expert-escape-rings", type=str, default="",
-                    help="soft expert: comma-separated ring angles (deg) also scored when the view is blocked, "
+                    help="soft expert: comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
                          "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
     args = ap.parse_args(argv)
     try:
@@ -107,10 +107,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import activepose_envs  # noqa: F401
     from policies.tracking import ScriptedExpert
-    from policies.tracking.expert import ExpertConfig
+    from policies.tracking.expert import ExpertConfig, parse_escape_rings
 
     try:
-        rings = tuple(float(a) for a in args.expert_escape_rings.split(",") if a.strip())
+        rings = parse_escape_rings(args.expert_escape_rings)
         expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
                                   escape_rings_deg=rings)
     except ValueError as e:

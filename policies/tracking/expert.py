@@ -96,6 +96,21 @@ class ExpertConfig:
             raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
 
 
+def parse_escape_rings(text: str) -> tuple[float, ...]:
+    """``"55,90"`` -> ``(55.0, 90.0)`` (the command lines' ``--expert-escape-rings``); ``""`` -> ``()``.
+
+    Raises ``ValueError`` naming the item that is not a number."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        try:
+            out.append(float(item))
+        except ValueError:
+            raise ValueError(f"escape rings must be comma-separated angles in degrees (e.g. 55,90), got {item!r}") from None
+    return tuple(out)
+
+
 def _slerp_capped(R0: NDArray, R1: NDArray, max_angle: float) -> NDArray:
     w = rotation_log(R0.T @ R1)
     if np.linalg.norm(w) <= max_angle:
@@ -276,4 +291,4 @@ class ScriptedExpert:
         return pose_to_vec9(T_be)
 
 
-__all__ = ["ScriptedExpert", "ExpertConfig"]
+__all__ = ["ScriptedExpert", "ExpertConfig", "parse_escape_rings"]
