@@ -43,12 +43,12 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+import mink
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.geometry import axis_angle_to_matrix, look_at, make_pose, pose_to_vec9, rotation_log
-from activepose_envs.workcell import MANIP
 
 from .base import T_C_E
 
@@ -129,11 +129,9 @@ class ScriptedExpert:
         self._k = 0
         self._resync = False
         self._past: deque[NDArray] = deque(maxlen=config.history_frames)
-        #: the manipulation arm's bodies (it carries the part, so its occlusion lasts; the
-        #: occlusion scenario's occluder passes by)
-        m = self.env.model
-        self._carrier_bodies = frozenset(
-            b for b in range(m.nbody) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(MANIP))
+        #: the manipulation arm's bodies, its kinematic subtree (it carries the part, so its
+        #: occlusion lasts; the occlusion scenario's occluder passes by)
+        self._carrier_bodies = frozenset(mink.get_subtree_body_ids(self.env.model, self.env.ids.manip_base_body))
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         e = self.env
