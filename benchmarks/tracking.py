@@ -11,8 +11,8 @@ with its defaults -- two horizons of 8 DDIM steps averaged per call, the first p
 executed, replanned every 2 control steps -- or the execution the flags give),
 ``diffusion_paper`` (the same checkpoint in the paper's Alg. 2 exactly,
 ``DiffusionTrackerConfig.paper()``: one 10-step sample, the path through the last k_h = 5 of K = 10
-poses, replanned after k_h steps) and ``expert`` (the privileged scripted teleoperator that
-recorded the demonstrations). With a diffusion method the run also measures the policy's
+poses, replanned after k_h steps) and ``expert`` (the privileged scripted teleoperator, with the
+``--expert-*`` options given; the demonstrations are recorded by it). With a diffusion method the run also measures the policy's
 inference latency per call (2 torch threads, after the trials) and draws the training curve of
 the checkpoint's ``train.log``.
 
@@ -62,7 +62,9 @@ def make_policy(method: str, env, job: dict | None = None):
         rings = parse_escape_rings(job.get("expert_escape_rings", ""))
         return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
                                                 alternatives=job.get("expert_alternatives", "random"),
-                                                escape_rings_deg=rings))
+                                                escape_rings_deg=rings,
+                                                occluder_lookahead=float(job.get("expert_occluder_lookahead", 0.0)),
+                                                aim=job.get("expert_aim", "look_at")))
     if method in DIFFUSION_METHODS:
         import torch
 
@@ -196,6 +198,16 @@ def plot_training_curve(log: pathlib.Path, png: pathlib.Path) -> int:
     return len(pts)
 
 
+def expert_caption(opts: dict) -> str:
+    """What the table's expert row is: the scripted teleoperator with the run's ``--expert-*`` options."""
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in opts.items())
+    what = (f"run with `{flags}`" if flags else
+            "with its default options (it aims ahead on the manipulation plan and picks among random directions)")
+    return ("The expert is the privileged scripted teleoperator (`policies.tracking.expert.ScriptedExpert`) "
+            f"{what}, shown as a reference, not a baseline; the expert that recorded the shipped checkpoint's "
+            "demonstrations is named in `checkpoints/diffusion_tracker/README.md`.")
+
+
 def main(argv: list[str] | None = None) -> None:
     from policies.tracking.diffusion import DiffusionTrackerConfig  # (no torch import until a tracker loads)
 
@@ -232,6 +244,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--expert-escape-rings", type=str, default="",
                     help="expert (soft): comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
                          "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
+    ap.add_argument("--expert-occluder-lookahead", type=float, default=0.0,
+                    help="expert: seconds along the manipulation plan (privileged) at which each view's visibility "
+                         "is also judged, so views the arm is about to block are left early "
+                         "(ExpertConfig.occluder_lookahead; default 0: the current arm only)")
+    ap.add_argument("--expert-aim", choices=["look_at", "swing"], default="look_at",
+                    help="expert: turn the camera towards look_at's upright pose, or turn its optical axis by the "
+                         "smallest rotation and roll upright only with what is left (ExpertConfig.aim)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -271,14 +290,17 @@ def main(argv: list[str] | None = None) -> None:
     try:  # the expert's options fail here, not in a worker process
         from policies.tracking.expert import ExpertConfig, parse_escape_rings
         ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
-                     escape_rings_deg=parse_escape_rings(args.expert_escape_rings))
+                     escape_rings_deg=parse_escape_rings(args.expert_escape_rings),
+                     occluder_lookahead=args.expert_occluder_lookahead, aim=args.expert_aim)
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
     expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
                                       ("expert_alternatives", args.expert_alternatives),
-                                      ("expert_escape_rings", args.expert_escape_rings))
+                                      ("expert_escape_rings", args.expert_escape_rings),
+                                      ("expert_occluder_lookahead", args.expert_occluder_lookahead),
+                                      ("expert_aim", args.expert_aim))
                    if v != ap.get_default(k)}  # the default expert keeps its trial keys
-    expert_tag = "".join(f"|{v}" for v in expert_opts.values())
+    expert_tag = "".join(f"|occ{v}" if k == "expert_occluder_lookahead" else f"|{v}" for k, v in expert_opts.items())
     def method_fields(m: str) -> tuple[str, dict]:
         """A method's trial-key suffix and the job fields that build its policy."""
         if m == "expert":
@@ -366,8 +388,7 @@ def main(argv: list[str] | None = None) -> None:
         f"- env speed (no pixels, excluding policy time): {speed}\n"
         + extra + "\n"
         "SR (%) per scenario and object; scenario averages with 95% Wilson intervals. "
-        "The expert is the privileged scripted teleoperator that records the demonstrations "
-        "(it knows the planned motion), shown as a reference, not a baseline.\n"
+        + (expert_caption(expert_opts) if "expert" in methods else "") + "\n"
     )
     _, md = write_table("tracking", header, rows, intro, args.out)
     import csv

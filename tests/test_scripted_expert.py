@@ -156,6 +156,67 @@ def test_escape_rings_leave_a_view_blocked_by_the_manipulation_arm():
     assert blocked <= 10
 
 
+def test_occluder_lookahead_leaves_the_view_before_the_arm_blocks_it():
+    """Judging each view also with the manipulation arm where its plan puts it 0.6 s ahead, the
+    soft expert turns away before the wrist sweeps into the line of sight (same episode)."""
+    ok, steps, blocked = _blocked_run(ExpertConfig(anticipation="history", alternatives="soft",
+                                                   occluder_lookahead=0.6))
+    assert ok and steps == 200, f"lost the part at step {steps}"
+    assert blocked <= 10
+
+
+def test_occluder_lookahead_leaves_the_simulation_as_it_was():
+    """Scoring poses the arms and the part where the plan puts them (kinematics only); acting must
+    leave the simulated state exactly as it was, or the episode would run on a displaced arm."""
+    env = gym.make("ActivePose/TrackCircular-v0", object="peg")
+    expert = ScriptedExpert(env, ExpertConfig(anticipation="history", alternatives="soft", occluder_lookahead=0.6))
+    obs, info = env.reset(seed=10001)
+    expert.reset(obs, info)
+    d = env.unwrapped.data
+    for _ in range(3):
+        qpos, xpos = d.qpos.copy(), d.xpos.copy()
+        action = expert.act(obs)
+        np.testing.assert_array_equal(d.qpos, qpos)
+        np.testing.assert_allclose(d.xpos, xpos, atol=1e-12)
+        obs, *_ = env.step(action)
+    env.close()
+
+
+def _off_axis_deg(R, p):
+    """Angle between a camera's optical axis (z of ``R``, at the origin) and the direction to ``p``."""
+    return np.degrees(np.arccos(np.clip(R[:, 2] @ (p / np.linalg.norm(p)), -1, 1)))
+
+
+def test_swing_aim_keeps_the_optical_axis_on_the_part_where_look_at_rolls_fast():
+    """Near-vertical views: ``look_at``'s upright roll turns by tens of degrees for a small move of
+    the target, and a capped slerp towards it spends its step on the roll, leaving the optical axis
+    off the part (measured: 32 deg after 10 steps, random motion of the flange, seed 10019).  The
+    swing turns the axis first, and rolls towards upright only with what is left of the step."""
+    from activepose_envs.geometry import look_at, rotation_angle
+
+    from policies.tracking.expert import _slerp_capped, _swing_capped
+
+    cam = np.zeros(3)
+    R0 = look_at(cam, [0.02, 0.0, -0.36])[:3, :3]  # looking almost straight down, upright for that target
+    target = np.array([0.0, 0.02, -0.36])  # a 2 cm move of the target: look_at's roll turns ~90 deg
+    R_la = look_at(cam, target)[:3, :3]
+    assert np.degrees(rotation_angle(R0.T @ R_la)) > 60
+    assert _off_axis_deg(_slerp_capped(R0, R_la, 0.2), target) > 1.0  # the slerp's 0.2 rad went mostly into the roll
+    R = _swing_capped(R0, cam, target, 0.2, 0.05)
+    assert _off_axis_deg(R, target) < 1e-3  # the axis is on the target in one step
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    # a target too far for one step: the axis turns by exactly the cap, towards it, no roll spent
+    far = np.array([0.3, 0.0, -0.2])
+    R = _swing_capped(R0, cam, far, 0.2, 0.05)
+    assert np.isclose(np.degrees(rotation_angle(R0.T @ R)), np.degrees(0.2), atol=1e-6)
+    assert _off_axis_deg(R, far) < _off_axis_deg(R0, far)
+    # with the budget left over, the image rolls towards upright, by at most max_roll per step
+    R_rolled = R0 @ np.array([[np.cos(0.5), -np.sin(0.5), 0], [np.sin(0.5), np.cos(0.5), 0], [0, 0, 1]])
+    R = _swing_capped(R_rolled, cam, R0[:, 2], 0.2, 0.05)
+    assert np.isclose(rotation_angle(R_rolled.T @ R), 0.05, atol=1e-6)
+    assert rotation_angle(R0.T @ R) < rotation_angle(R0.T @ R_rolled)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"anticipation": "oracle"}, "anticipation must be"),
     ({"alternatives": "grid"}, "alternatives must be"),
@@ -163,6 +224,8 @@ def test_escape_rings_leave_a_view_blocked_by_the_manipulation_arm():
     ({"soft_temperature": 0.0}, "soft_temperature must be > 0"),
     ({"soft_gain": 1.5}, "soft_gain must be in"),
     ({"lookahead": -0.1}, "lookahead must be >= 0"),
+    ({"occluder_lookahead": -0.5}, "occluder_lookahead must be >= 0"),
+    ({"aim": "lookat"}, "aim must be 'look_at' or 'swing'"),
     ({"alternatives": "soft", "escape_rings_deg": (0.0,)}, "escape_rings_deg must be angles"),
     ({"alternatives": "ring", "escape_rings_deg": (55.0,)}, "alternatives='soft' only"),
 ])

@@ -26,3 +26,22 @@ def test_a_trials_job_rebuilds_the_execution_it_is_keyed_by(method, cfg):
     tracker = make_policy(method, env, {**job, "seed": 0})
     assert tracker.config == cfg
     env.close()
+
+
+def test_an_expert_job_rebuilds_the_expert_its_trials_and_caption_name():
+    """An expert trial's job fields (the ``--expert-*`` options that differ from the defaults) build
+    exactly that expert in the worker, and the table's caption says which expert its row is."""
+    from benchmarks.tracking import expert_caption
+    from policies.tracking.expert import ExpertConfig
+
+    opts = {"expert_anticipation": "history", "expert_alternatives": "soft", "expert_escape_rings": "55,90",
+            "expert_occluder_lookahead": 0.6, "expert_aim": "swing"}
+    env = gym.make("ActivePose/TrackCircular-v0", object="peg")
+    expert = make_policy("expert", env, {**opts, "seed": 0})
+    assert expert.config == ExpertConfig(anticipation="history", alternatives="soft", escape_rings_deg=(55.0, 90.0),
+                                         occluder_lookahead=0.6, aim="swing")
+    assert make_policy("expert", env, {"seed": 0}).config == ExpertConfig()
+    env.close()
+    caption = expert_caption(opts)
+    assert "--expert-alternatives soft" in caption and "--expert-occluder-lookahead 0.6" in caption
+    assert "default options" in expert_caption({})

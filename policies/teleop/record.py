@@ -80,6 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expert-escape-rings", type=str, default="",
                     help="soft expert: comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
                          "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
+    ap.add_argument("--expert-occluder-lookahead", type=float, default=0.0,
+                    help="the expert also judges each view by what it will see this many seconds along the "
+                         "manipulation plan (privileged), leaving views the arm is about to block "
+                         "(ExpertConfig.occluder_lookahead; default 0: the current arm only)")
+    ap.add_argument("--expert-aim", choices=["look_at", "swing"], default="look_at",
+                    help="the expert turns the camera towards look_at's upright pose, or turns its optical axis by "
+                         "the smallest rotation and rolls upright only with what is left (ExpertConfig.aim)")
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
@@ -112,9 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rings = parse_escape_rings(args.expert_escape_rings)
         expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
-                                  escape_rings_deg=rings)
+                                  escape_rings_deg=rings, occluder_lookahead=args.expert_occluder_lookahead,
+                                  aim=args.expert_aim)
     except ValueError as e:
-        ap.error(f"--expert-escape-rings: {e}")
+        ap.error(f"--expert-*: {e}")
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = set(scenarios) - set(SCENARIO_IDS)

@@ -31,7 +31,11 @@ until the pose is lost (most of its failures in the circular and random scenario
 manipulation arm hides more than ``1 - min_visible`` of the part, and a clear direction there
 dominates the weights.  Not when the part is merely leaving the image (turning away then loses
 it), nor behind the occlusion scenario's occluder (it passes by; waiting is better): measured on
-benchmarks.tracking's 320 trials, benchmarks/results/tracking.md.
+benchmarks.tracking's 320 trials, benchmarks/results/tracking.md.  With ``occluder_lookahead``
+(seconds, privileged like ``anticipation="plan"``) every direction is also judged with the
+manipulation arm and its part where the arm's plan puts them that far ahead (kinematics only, the
+state restored), and counts as the worse of now and then: a view the arm is about to sweep across
+is left while the camera can still travel, instead of after it is blocked.
 The camera looks at the object;
 motion per step is capped (smooth), and the env's IK executes it within the joint velocity
 limits.
@@ -75,6 +79,15 @@ class ExpertConfig:
     #: current direction, also score rings this far (deg) around it (``n_alternatives`` directions
     #: each), so that a view blocked by the arm that carries the part is left for a clear one; () = off
     escape_rings_deg: tuple[float, ...] = ()
+    #: seconds: also judge each direction by what it will see when the manipulation arm (and the
+    #: part it carries) have moved this far along their *plan* (privileged), so that a view the
+    #: arm is about to sweep across is left before it is blocked; 0 = the current arm only
+    occluder_lookahead: float = 0.0
+    #: how the camera is turned to the look-at point each step (within ``max_rot_step``):
+    #: ``"look_at"`` slerps towards ``look_at``'s upright pose; ``"swing"`` turns the optical axis
+    #: by the smallest rotation and rolls towards upright only with what is left (<= ``max_roll_step``)
+    aim: str = "look_at"
+    max_roll_step: float = 0.05  # rad per step, "swing"
 
     def __post_init__(self) -> None:
         if self.anticipation not in ("plan", "history"):
@@ -94,6 +107,10 @@ class ExpertConfig:
             raise ValueError("escape_rings_deg works with alternatives='soft' only (the others re-plan on min_visible)")
         if self.lookahead < 0:
             raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
+        if self.aim not in ("look_at", "swing"):
+            raise ValueError(f"aim must be 'look_at' or 'swing', got {self.aim!r}")
+        if self.occluder_lookahead < 0:
+            raise ValueError(f"occluder_lookahead must be >= 0 seconds, got {self.occluder_lookahead}")
 
 
 def parse_escape_rings(text: str) -> tuple[float, ...]:
@@ -116,6 +133,28 @@ def _slerp_capped(R0: NDArray, R1: NDArray, max_angle: float) -> NDArray:
     if np.linalg.norm(w) <= max_angle:
         return R1
     return R0 @ axis_angle_to_matrix(w, max_angle)
+
+
+def _swing_capped(R0: NDArray, p_cam: NDArray, p_look: NDArray, max_angle: float, max_roll: float) -> NDArray:
+    """Turn the OpenCV camera ``R0`` so its optical axis (z) points from ``p_cam`` at ``p_look``.
+
+    The axis is turned by the smallest rotation (a swing about ``z x z_des``, at most ``max_angle``);
+    what is left of the step's budget, at most ``max_roll``, rolls the image towards upright (as
+    ``look_at`` would).  Unlike a capped slerp towards ``look_at``'s pose, a large roll difference
+    (near-vertical views, where ``look_at``'s roll turns quickly) never keeps the axis off the part."""
+    z0 = R0[:, 2]
+    z1 = p_look - p_cam
+    z1 = z1 / max(float(np.linalg.norm(z1)), 1e-9)
+    axis = np.cross(z0, z1)
+    ang = float(np.arccos(np.clip(z0 @ z1, -1.0, 1.0)))
+    swing = min(ang, max_angle)
+    R = axis_angle_to_matrix(axis, swing) @ R0 if np.linalg.norm(axis) > 1e-9 else R0.copy()
+    budget = min(max_angle - swing, max_roll)
+    if budget > 0:
+        R_up = look_at(p_cam, p_cam + R[:, 2])[:3, :3]  # same axis, upright image
+        twist = float(np.arctan2(np.cross(R[:, 0], R_up[:, 0]) @ R[:, 2], R[:, 0] @ R_up[:, 0]))
+        R = axis_angle_to_matrix(R[:, 2], float(np.clip(twist, -budget, budget))) @ R
+    return R
 
 
 class ScriptedExpert:
@@ -190,12 +229,40 @@ class ScriptedExpert:
         e.data.qpos[e.ids.sensing_qpos] = res.q
         mujoco.mj_kinematics(e.model, e.data)
         vis = e.visibility.compute(e.data, T_wc, e.wrist_K_full)
+        visible = vis.visible_fraction
+        occluded = sum(n for b, n in vis.blocked_by.items() if b in self._carrier_bodies) / max(vis.n_front, 1)
+        if self.config.occluder_lookahead > 0:
+            # the same camera with the manipulation arm and its part where the plan puts them:
+            # a view is as good as the worse of now and then
+            q_all = e.data.qpos.copy()
+            p_obj = self._set_planned_carrier(self.config.occluder_lookahead)
+            vis_f = e.visibility.compute(e.data, look_at(cam, p_obj), e.wrist_K_full)
+            e.data.qpos[:] = q_all
+            visible = min(visible, vis_f.visible_fraction)
+            occluded = max(occluded, sum(n for b, n in vis_f.blocked_by.items() if b in self._carrier_bodies)
+                           / max(vis_f.n_front, 1))
         e.data.qpos[e.ids.sensing_qpos] = q_save
         mujoco.mj_kinematics(e.model, e.data)
         # Prefer small joint motion (no arm reconfiguration) and the current direction.
         joint_move = float(np.linalg.norm(res.q - q_save))
-        occluded = sum(n for b, n in vis.blocked_by.items() if b in self._carrier_bodies) / max(vis.n_front, 1)
-        return vis.visible_fraction - 0.1 * joint_move + 0.2 * float(d @ self._dir), vis.visible_fraction, occluded
+        return visible - 0.1 * joint_move + 0.2 * float(d @ self._dir), visible, occluded
+
+    def _set_planned_carrier(self, dt_ahead: float) -> NDArray:
+        """Pose the manipulation arm (kinematics only) where its plan puts it ``dt_ahead`` s from now,
+        with the part in its hand; returns the part's position then.  The caller restores qpos."""
+        e = self.env
+        k_f = min(len(e._q_manip) - 1, e._t + int(round(dt_ahead * e.config.control_hz)))
+        e.data.qpos[e.ids.manip_qpos[:7]] = e._q_manip[k_f]
+        mujoco.mj_kinematics(e.model, e.data)
+        hand = e.model.site_bodyid[e.ids.tcp_site]
+        T_obj = make_pose(e.data.xmat[hand].reshape(3, 3), e.data.xpos[hand]) @ e.T_hand_obj
+        a = e.ids.object_qpos
+        e.data.qpos[a: a + 3] = T_obj[:3, 3]
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, T_obj[:3, :3].ravel())
+        e.data.qpos[a + 3: a + 7] = quat
+        mujoco.mj_kinematics(e.model, e.data)
+        return T_obj[:3, 3].copy()
 
     def _alternatives(self, d: NDArray, angle_deg: float | None = None) -> list[NDArray]:
         """Candidate viewing directions around ``d`` (unit vectors, above the horizontal)."""
@@ -284,7 +351,10 @@ class ScriptedExpert:
         if n > cfg.max_step:
             step *= cfg.max_step / n
         p_new = T_wc[:3, 3] + step
-        R_new = _slerp_capped(T_wc[:3, :3], look_at(p_new, p_look)[:3, :3], cfg.max_rot_step)
+        if cfg.aim == "swing":
+            R_new = _swing_capped(T_wc[:3, :3], p_new, p_look, cfg.max_rot_step, cfg.max_roll_step)
+        else:
+            R_new = _slerp_capped(T_wc[:3, :3], look_at(p_new, p_look)[:3, :3], cfg.max_rot_step)
         T_be = e.T_base_world @ make_pose(R_new, p_new) @ T_C_E
         return pose_to_vec9(T_be)
 
