@@ -57,14 +57,9 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "world_camera":
         return WorldCameraPolicy()
     if method == "expert":
-        from policies.tracking.expert import ExpertConfig, parse_escape_rings
+        from policies.tracking.expert import expert_config_from_args
 
-        rings = parse_escape_rings(job.get("expert_escape_rings", ""))
-        return ScriptedExpert(env, ExpertConfig(anticipation=job.get("expert_anticipation", "plan"),
-                                                alternatives=job.get("expert_alternatives", "random"),
-                                                escape_rings_deg=rings,
-                                                occluder_lookahead=float(job.get("expert_occluder_lookahead", 0.0)),
-                                                aim=job.get("expert_aim", "look_at")))
+        return ScriptedExpert(env, expert_config_from_args(job))
     if method in DIFFUSION_METHODS:
         import torch
 
@@ -237,20 +232,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--replan-every", type=int, default=DiffusionTrackerConfig.replan_every,
                     help="diffusion: control steps executed per call (0 = k_h, the paper's; default "
                          f"{DiffusionTrackerConfig.replan_every})")
-    ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
-                    help="expert: aim ahead on the manipulation plan (privileged) or on the observed motion")
-    ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
-                    help="expert: random alternative viewing directions, a fixed ring, or the ring score-weighted every step")
-    ap.add_argument("--expert-escape-rings", type=str, default="",
-                    help="expert (soft): comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
-                         "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
-    ap.add_argument("--expert-occluder-lookahead", type=float, default=0.0,
-                    help="expert: seconds along the manipulation plan (privileged) at which each view's visibility "
-                         "is also judged, so views the arm is about to block are left early "
-                         "(ExpertConfig.occluder_lookahead; default 0: the current arm only)")
-    ap.add_argument("--expert-aim", choices=["look_at", "swing"], default="look_at",
-                    help="expert: turn the camera towards look_at's upright pose, or turn its optical axis by the "
-                         "smallest rotation and roll upright only with what is left (ExpertConfig.aim)")
+    from policies.tracking.expert import EXPERT_OPTION_DEFAULTS, add_expert_arguments, expert_config_from_args
+
+    add_expert_arguments(ap)
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -288,18 +272,11 @@ def main(argv: list[str] | None = None) -> None:
                 tracker_cfgs["diffusion"].trial_tag == tracker_cfgs["diffusion_paper"].trial_tag:
             ap.error("with these flags 'diffusion' is the paper's execution: drop 'diffusion_paper' from --methods")
     try:  # the expert's options fail here, not in a worker process
-        from policies.tracking.expert import ExpertConfig, parse_escape_rings
-        ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
-                     escape_rings_deg=parse_escape_rings(args.expert_escape_rings),
-                     occluder_lookahead=args.expert_occluder_lookahead, aim=args.expert_aim)
+        expert_config_from_args(args)
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
-    expert_opts = {k: v for k, v in (("expert_anticipation", args.expert_anticipation),
-                                      ("expert_alternatives", args.expert_alternatives),
-                                      ("expert_escape_rings", args.expert_escape_rings),
-                                      ("expert_occluder_lookahead", args.expert_occluder_lookahead),
-                                      ("expert_aim", args.expert_aim))
-                   if v != ap.get_default(k)}  # the default expert keeps its trial keys
+    expert_opts = {k: getattr(args, k) for k, v in EXPERT_OPTION_DEFAULTS.items()
+                   if getattr(args, k) != v}  # the default expert keeps its trial keys
     expert_tag = "".join(f"|occ{v}" if k == "expert_occluder_lookahead" else f"|{v}" for k, v in expert_opts.items())
     def method_fields(m: str) -> tuple[str, dict]:
         """A method's trial-key suffix and the job fields that build its policy."""

@@ -71,22 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--takeover-off-axis-deg", type=float, default=15.0,
                     help="DAgger: ... or when the part is this far off the optical axis")
     ap.add_argument("--takeover-hold", type=int, default=10, help="DAgger: steps the expert keeps control")
-    ap.add_argument("--expert-anticipation", choices=["plan", "history"], default="plan",
-                    help="the expert aims ahead on the manipulation plan (privileged) or on the part's "
-                         "observed motion (learnable from the policy's inputs)")
-    ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default="random",
-                    help="the expert's alternative viewing directions: random, a fixed ring (deterministic), "
-                         "or soft (the ring scored every step, score-weighted: labels continuous in the state)")
-    ap.add_argument("--expert-escape-rings", type=str, default="",
-                    help="soft expert: comma-separated ring angles (deg) also scored while the manipulation arm hides the part, "
-                         "e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
-    ap.add_argument("--expert-occluder-lookahead", type=float, default=0.0,
-                    help="the expert also judges each view by what it will see this many seconds along the "
-                         "manipulation plan (privileged), leaving views the arm is about to block "
-                         "(ExpertConfig.occluder_lookahead; default 0: the current arm only)")
-    ap.add_argument("--expert-aim", choices=["look_at", "swing"], default="look_at",
-                    help="the expert turns the camera towards look_at's upright pose, or turns its optical axis by "
-                         "the smallest rotation and rolls upright only with what is left (ExpertConfig.aim)")
+    from policies.tracking.expert import add_expert_arguments, expert_config_from_args
+
+    add_expert_arguments(ap)
     args = ap.parse_args(argv)
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
@@ -114,13 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import activepose_envs  # noqa: F401
     from policies.tracking import ScriptedExpert
-    from policies.tracking.expert import ExpertConfig, parse_escape_rings
-
     try:
-        rings = parse_escape_rings(args.expert_escape_rings)
-        expert_cfg = ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
-                                  escape_rings_deg=rings, occluder_lookahead=args.expert_occluder_lookahead,
-                                  aim=args.expert_aim)
+        expert_cfg = expert_config_from_args(args)
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
 

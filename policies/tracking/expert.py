@@ -45,6 +45,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import mink
@@ -126,6 +127,46 @@ def parse_escape_rings(text: str) -> tuple[float, ...]:
         except ValueError:
             raise ValueError(f"escape rings must be comma-separated angles in degrees (e.g. 55,90), got {item!r}") from None
     return tuple(out)
+
+
+#: the ``--expert-*`` options (as ``argparse`` destinations) and their defaults, those of :class:`ExpertConfig`
+EXPERT_OPTION_DEFAULTS: dict[str, Any] = {"expert_anticipation": "plan", "expert_alternatives": "random",
+                                          "expert_escape_rings": "", "expert_occluder_lookahead": 0.0,
+                                          "expert_aim": "look_at"}
+
+
+def add_expert_arguments(ap) -> None:
+    """The ``--expert-*`` options of :class:`ExpertConfig` on an ``argparse`` parser (the command lines
+    that run the expert: ``benchmarks.tracking``, ``policies.teleop.record``); read them back with
+    :func:`expert_config_from_args`."""
+    dflt = EXPERT_OPTION_DEFAULTS
+    ap.add_argument("--expert-anticipation", choices=["plan", "history"], default=dflt["expert_anticipation"],
+                    help="the expert aims ahead on the manipulation plan (privileged) or on the part's "
+                         "observed motion (learnable from the policy's inputs)")
+    ap.add_argument("--expert-alternatives", choices=["random", "ring", "soft"], default=dflt["expert_alternatives"],
+                    help="the expert's alternative viewing directions: random, a fixed ring (deterministic), "
+                         "or soft (the ring scored every step, score-weighted: labels continuous in the state)")
+    ap.add_argument("--expert-escape-rings", type=str, default=dflt["expert_escape_rings"],
+                    help="soft expert: comma-separated ring angles (deg) also scored while the manipulation arm "
+                         "hides the part, e.g. 55,90 (ExpertConfig.escape_rings_deg; default: none)")
+    ap.add_argument("--expert-occluder-lookahead", type=float, default=dflt["expert_occluder_lookahead"],
+                    help="the expert also judges each view by what it will see this many seconds along the "
+                         "manipulation plan (privileged), leaving views the arm is about to block "
+                         "(ExpertConfig.occluder_lookahead; default 0: the current arm only)")
+    ap.add_argument("--expert-aim", choices=["look_at", "swing"], default=dflt["expert_aim"],
+                    help="the expert turns the camera towards look_at's upright pose, or turns its optical axis by "
+                         "the smallest rotation and rolls upright only with what is left (ExpertConfig.aim)")
+
+
+def expert_config_from_args(args) -> ExpertConfig:
+    """The :class:`ExpertConfig` of the options :func:`add_expert_arguments` added (``args`` may also be
+    a ``dict`` holding some of them, e.g. a benchmark job; the rest take their defaults);
+    ``ValueError`` (naming the option's rule) for a bad combination or value."""
+    if isinstance(args, dict):
+        args = SimpleNamespace(**{k: args.get(k, v) for k, v in EXPERT_OPTION_DEFAULTS.items()})
+    return ExpertConfig(anticipation=args.expert_anticipation, alternatives=args.expert_alternatives,
+                        escape_rings_deg=parse_escape_rings(args.expert_escape_rings),
+                        occluder_lookahead=args.expert_occluder_lookahead, aim=args.expert_aim)
 
 
 def _slerp_capped(R0: NDArray, R1: NDArray, max_angle: float) -> NDArray:
@@ -359,4 +400,5 @@ class ScriptedExpert:
         return pose_to_vec9(T_be)
 
 
-__all__ = ["ScriptedExpert", "ExpertConfig", "parse_escape_rings"]
+__all__ = ["ScriptedExpert", "ExpertConfig", "parse_escape_rings", "add_expert_arguments", "expert_config_from_args",
+           "EXPERT_OPTION_DEFAULTS"]
