@@ -227,14 +227,7 @@ class TrackingEnv(gym.Env):
         if len(ids.manip_act) > 7:
             d.ctrl[ids.manip_act[7]] = 255.0 * finger / 0.04
         mujoco.mj_forward(m, d)
-        hand = m.site_bodyid[ids.tcp_site]
-        T_world_hand = make_pose(d.xmat[hand].reshape(3, 3), d.xpos[hand])
-        T_world_obj = T_world_hand @ self.T_hand_obj
-        a = ids.object_qpos
-        d.qpos[a: a + 3] = T_world_obj[:3, 3]
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, T_world_obj[:3, :3].ravel())
-        d.qpos[a + 3: a + 7] = q
+        self.put_object_in_hand()
         e = ids.grasp_weld
         m.eq_data[e, 0:3] = 0.0  # anchor in the object frame
         m.eq_data[e, 3:6] = self.T_hand_obj[:3, 3]  # object pose in the hand frame
@@ -245,6 +238,19 @@ class TrackingEnv(gym.Env):
         d.eq_active[e] = 1
         d.qvel[:] = 0
         mujoco.mj_forward(m, d)
+
+    def put_object_in_hand(self) -> NDArray:
+        """Write the part's free-joint qpos where the hand (its pose in ``data``, as last computed)
+        holds it (``T_hand_obj``); returns that world pose.  The caller recomputes the kinematics."""
+        d, ids = self.data, self.ids
+        hand = self.model.site_bodyid[ids.tcp_site]
+        T_world_obj = make_pose(d.xmat[hand].reshape(3, 3), d.xpos[hand]) @ self.T_hand_obj
+        a = ids.object_qpos
+        d.qpos[a: a + 3] = T_world_obj[:3, 3]
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, T_world_obj[:3, :3].ravel())
+        d.qpos[a + 3: a + 7] = q
+        return T_world_obj
 
     def _place_camera(self, rng: np.random.Generator) -> bool:
         """A feasible first view that sees most of the part (not hidden by the hand)."""

@@ -130,9 +130,10 @@ def parse_escape_rings(text: str) -> tuple[float, ...]:
 
 
 #: the ``--expert-*`` options (as ``argparse`` destinations) and their defaults, those of :class:`ExpertConfig`
-EXPERT_OPTION_DEFAULTS: dict[str, Any] = {"expert_anticipation": "plan", "expert_alternatives": "random",
-                                          "expert_escape_rings": "", "expert_occluder_lookahead": 0.0,
-                                          "expert_aim": "look_at"}
+EXPERT_OPTION_DEFAULTS: dict[str, Any] = {
+    "expert_anticipation": ExpertConfig.anticipation, "expert_alternatives": ExpertConfig.alternatives,
+    "expert_escape_rings": ",".join(f"{a:g}" for a in ExpertConfig.escape_rings_deg),
+    "expert_occluder_lookahead": ExpertConfig.occluder_lookahead, "expert_aim": ExpertConfig.aim}
 
 
 def add_expert_arguments(ap) -> None:
@@ -212,6 +213,8 @@ class ScriptedExpert:
         #: the manipulation arm's bodies, its kinematic subtree (it carries the part, so its
         #: occlusion lasts; the occlusion scenario's occluder passes by)
         self._carrier_bodies = frozenset(mink.get_subtree_body_ids(self.env.model, self.env.ids.manip_base_body))
+        #: this step's planned carrier pose (``_plan_carrier``), with ``occluder_lookahead``
+        self._planned: tuple[NDArray, NDArray, NDArray] | None = None
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         e = self.env
@@ -271,39 +274,45 @@ class ScriptedExpert:
         mujoco.mj_kinematics(e.model, e.data)
         vis = e.visibility.compute(e.data, T_wc, e.wrist_K_full)
         visible = vis.visible_fraction
-        occluded = sum(n for b, n in vis.blocked_by.items() if b in self._carrier_bodies) / max(vis.n_front, 1)
-        if self.config.occluder_lookahead > 0:
+        occluded = self._carrier_share(vis)
+        if self._planned is not None:
             # the same camera with the manipulation arm and its part where the plan puts them:
             # a view is as good as the worse of now and then
-            q_all = e.data.qpos.copy()
-            p_obj = self._set_planned_carrier(self.config.occluder_lookahead)
+            idx, q_planned, p_obj = self._planned
+            q_now = e.data.qpos[idx].copy()
+            e.data.qpos[idx] = q_planned
+            mujoco.mj_kinematics(e.model, e.data)
             vis_f = e.visibility.compute(e.data, look_at(cam, p_obj), e.wrist_K_full)
-            e.data.qpos[:] = q_all
+            e.data.qpos[idx] = q_now
             visible = min(visible, vis_f.visible_fraction)
-            occluded = max(occluded, sum(n for b, n in vis_f.blocked_by.items() if b in self._carrier_bodies)
-                           / max(vis_f.n_front, 1))
+            occluded = max(occluded, self._carrier_share(vis_f))
         e.data.qpos[e.ids.sensing_qpos] = q_save
         mujoco.mj_kinematics(e.model, e.data)
         # Prefer small joint motion (no arm reconfiguration) and the current direction.
         joint_move = float(np.linalg.norm(res.q - q_save))
         return visible - 0.1 * joint_move + 0.2 * float(d @ self._dir), visible, occluded
 
-    def _set_planned_carrier(self, dt_ahead: float) -> NDArray:
-        """Pose the manipulation arm (kinematics only) where its plan puts it ``dt_ahead`` s from now,
-        with the part in its hand; returns the part's position then.  The caller restores qpos."""
+    def _carrier_share(self, vis) -> float:
+        """Share of the part's front-facing surface that the manipulation arm (its carrier) hides."""
+        return sum(n for b, n in vis.blocked_by.items() if b in self._carrier_bodies) / max(vis.n_front, 1)
+
+    def _plan_carrier(self, dt_ahead: float) -> tuple[NDArray, NDArray, NDArray]:
+        """Where the manipulation arm's plan puts it, and the part in its hand, ``dt_ahead`` s from now:
+        ``(qpos indices, their values then, the part's position then)``.  The same for every direction
+        scored in a step (the sensing arm's joints do not move the other chain), so computed once per
+        step; ``data`` is left as it was."""
         e = self.env
         k_f = min(len(e._q_manip) - 1, e._t + int(round(dt_ahead * e.config.control_hz)))
+        a = e.ids.object_qpos
+        idx = np.r_[np.asarray(e.ids.manip_qpos[:7]), np.arange(a, a + 7)]
+        q_now = e.data.qpos[idx].copy()
         e.data.qpos[e.ids.manip_qpos[:7]] = e._q_manip[k_f]
         mujoco.mj_kinematics(e.model, e.data)
-        hand = e.model.site_bodyid[e.ids.tcp_site]
-        T_obj = make_pose(e.data.xmat[hand].reshape(3, 3), e.data.xpos[hand]) @ e.T_hand_obj
-        a = e.ids.object_qpos
-        e.data.qpos[a: a + 3] = T_obj[:3, 3]
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, T_obj[:3, :3].ravel())
-        e.data.qpos[a + 3: a + 7] = quat
+        p_obj = e.put_object_in_hand()[:3, 3].copy()
+        q_planned = e.data.qpos[idx].copy()
+        e.data.qpos[idx] = q_now
         mujoco.mj_kinematics(e.model, e.data)
-        return T_obj[:3, 3].copy()
+        return idx, q_planned, p_obj
 
     def _alternatives(self, d: NDArray, angle_deg: float | None = None) -> list[NDArray]:
         """Candidate viewing directions around ``d`` (unit vectors, above the horizontal)."""
@@ -360,6 +369,7 @@ class ScriptedExpert:
             self._dir = d / max(float(np.linalg.norm(d)), 1e-9)
             self._resync = False
         self._past.append(p_now)  # one act per control step
+        self._planned = self._plan_carrier(cfg.occluder_lookahead) if cfg.occluder_lookahead > 0 else None
         p_fut = self._future_object(cfg.lookahead)
         p_look = 0.5 * (p_now + p_fut)
         T_wc = e.T_world_cam("wrist")
