@@ -37,9 +37,17 @@ assessor's AUROC against noise-averaged labels (mean H over the 1 + R draws >= t
 wrong in at least half of the draws) and against the estimator's labels on the view's
 noise-free depth (one more estimate per view).  95% intervals of the single-draw AUROCs are
 percentile bootstraps over views (2,000 resamples, seed 0).
+Next to the entropy label, the **ambiguous-or-wrong** label (``H >= label_threshold`` or the top-1
+estimate wrong: the label the embedded model is trained on, ``EmbeddedConfig.error_label``) and the
+count of *confident wrong* views (wrong although ``H`` is below the threshold: e.g. a bolt plate
+lying face down, its distinguishing hole against the table, estimated as one of its four symmetric
+poses with confidence -- the entropy label calls such a view unambiguous).
+``ambiguity_views.csv`` keeps every held-out view's ``p_amb``, labels, rendered state and
+noise-redraw rates, for analyses that need no rerun.
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
-VLM variants' analogues).  Writes ``ambiguity.md/.csv`` and ``ambiguity_reliability.png``.
+VLM variants' analogues).  Writes ``ambiguity.md/.csv``, ``ambiguity_views.csv`` and
+``ambiguity_reliability.png``.
 """
 
 from __future__ import annotations
@@ -338,6 +346,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.latency_only:
         return _latency_table(objects, cfg, args, out)
     rows, panels, cnn_panels = [], [], []
+    view_rows: list[list] = []
     for i, obj in enumerate(objects):
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
@@ -362,6 +371,9 @@ def main(argv: list[str] | None = None) -> None:
         Hr, Wr, Hc, Wc = noise_redraws(part, est, views, args.noise_draws, 3000 + args.seed + i)
         nc = noise_columns(p, H, wrong, Hr, Wr, Hc, Wc, cfg.label_threshold)
         ci_ent, ci_wrong = bootstrap_auroc(p, y), bootstrap_auroc(p, wrong)
+        either = y | wrong  # the assessor's own training label: ambiguous, or the estimate is wrong
+        ci_either = bootstrap_auroc(p, either)
+        view_rows += per_view_rows(part.name, views, p, H, wrong, Hr, Wr, Hc, cfg.label_threshold)
         lat_ms = call_latency_ms(model, crops)
         stacked = None
         if args.assessor == "embedded" and not args.no_cnn:
@@ -387,7 +399,9 @@ def main(argv: list[str] | None = None) -> None:
             row.insert(7, auroc(p[~fv], p[fv]))
         else:
             row.insert(7, float("nan"))
-        row[6:6] = [f"{ci_ent[0]:.2f}-{ci_ent[1]:.2f}", f"{ci_wrong[0]:.2f}-{ci_wrong[1]:.2f}", nc["flips"],
+        row[6:6] = [f"{ci_ent[0]:.2f}-{ci_ent[1]:.2f}", f"{ci_wrong[0]:.2f}-{ci_wrong[1]:.2f}",
+                    int((~y & wrong).sum()), auroc(p[either], p[~either]), f"{ci_either[0]:.2f}-{ci_either[1]:.2f}",
+                    nc["flips"],
                     nc["ceil_ent"], nc["ceil_wrong"], nc["oracle_ent"], nc["oracle_wrong"], nc["auroc_ent_avg"], nc["auroc_wrong_rate"],
                     nc["auroc_ent_clean"], nc["auroc_wrong_clean"]]
         if args.env_views > 0:
@@ -406,7 +420,8 @@ def main(argv: list[str] | None = None) -> None:
         print(" | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row), flush=True)
         # the table after every part, so an interrupted run still leaves its finished rows
         header = ["part", "views", "ambiguous (H>=thr)", "top-1 wrong", "AUROC entropy label", "AUROC estimator wrong",
-                  "95% CI entropy", "95% CI wrong", "label flips (noise redraw)", "ceiling entropy (H, other draw)",
+                  "95% CI entropy", "95% CI wrong", "confident wrong (H<thr, top-1 wrong)",
+                  "AUROC ambiguous-or-wrong label", "95% CI ambiguous-or-wrong", "label flips (noise redraw)", "ceiling entropy (H, other draw)",
                   "ceiling wrong (H, other draw)",
                   "image-only oracle entropy", "image-only oracle wrong", "AUROC entropy (noise-avg label)", "AUROC wrong (rate >= 0.5)",
                   "AUROC entropy (noise-free label)", "AUROC wrong (noise-free)",
@@ -450,7 +465,10 @@ def main(argv: list[str] | None = None) -> None:
             "draw's labels: what the best image-only assessor would reach (estimated from the redraws, so a little "
             "below it); noise-avg label = mean H over all draws >= threshold; wrong rate = wrong in >= half the draws; "
             "noise-free label = the estimator's H (and top-1 error) on the same view's depth without noise. "
-            "95% CI: percentile bootstrap over views (2,000 resamples).",
+            "95% CI: percentile bootstrap over views (2,000 resamples). Confident wrong: views whose estimate is "
+            "wrong although its entropy is below the threshold (labelled unambiguous by the entropy label); "
+            "ambiguous-or-wrong label: H >= threshold or top-1 wrong, the label the embedded model is trained on "
+            "(error_label). Per-view scores and labels: ambiguity_views.csv.",
             "",
             f"Embedded model (per part, self-supervised): n_views={cfg.n_views}, label_threshold="
             f"{cfg.label_threshold}, label_softness={cfg.label_softness}, error_label={cfg.error_label} "
@@ -466,10 +484,45 @@ def main(argv: list[str] | None = None) -> None:
                       "the same labelled training crops (fit s: its whole fit, CNN included), scored on the same "
                       "held-out and env views; reliability diagram: ambiguity_reliability_cnn.png.")
         write_table("ambiguity", header, rows, intro, out)
+        write_view_table(view_rows, out / "ambiguity_views.csv")
         draw_reliability(panels, out / "ambiguity_reliability.png")
         if cnn_panels:
             draw_reliability(cnn_panels, out / "ambiguity_reliability_cnn.png")
     print(f"wrote {out / 'ambiguity.md'}")
+
+
+VIEW_COLUMNS = ("part", "view", "p_amb", "entropy", "ambiguous", "top1_wrong", "feature_visible", "stable_index",
+                "elevation_deg", "standoff_m", "redraw_ambiguous_rate", "redraw_wrong_rate", "noise_free_entropy")
+
+
+def per_view_rows(part_name: str, views, p: np.ndarray, H: np.ndarray, wrong: np.ndarray, Hr: np.ndarray,
+                  Wr: np.ndarray, Hc: np.ndarray, threshold: float) -> list[list]:
+    """One row of :data:`VIEW_COLUMNS` per held-out view: the assessor's ``p_amb``, the labels of
+    the first draw, the view's rendered state and its noise-redraw rates (NaN without redraws)."""
+    from policies.assessors.view_state import state_row
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # no redraws (or none valid): NaN rates
+        r_amb = np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1) if Hr.shape[1] else \
+            np.full(len(H), np.nan)
+        r_wrong = np.nanmean(Wr, axis=1) if Wr.shape[1] else np.full(len(H), np.nan)
+    out = []
+    for i, (v, _) in enumerate(views):
+        s = state_row(v)
+        out.append([part_name, i, float(p[i]), float(H[i]), bool(H[i] >= threshold), bool(wrong[i]),
+                    "" if v.feature_visible is None else bool(v.feature_visible), int(s[0]), round(float(s[4]), 2),
+                    round(float(s[5]), 4), float(r_amb[i]), float(r_wrong[i]), float(Hc[i])])
+    return out
+
+
+def write_view_table(rows: list[list], path: pathlib.Path) -> None:
+    """``ambiguity_views.csv``: :data:`VIEW_COLUMNS`, one row per held-out view of every part so far."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(VIEW_COLUMNS)
+        w.writerows(rows)
 
 
 def call_latency_ms(model, crops: np.ndarray) -> float:

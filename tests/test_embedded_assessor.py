@@ -226,3 +226,37 @@ def test_benchmark_noise_ceiling_columns():
     lo, hi = bootstrap_auroc(p, H0 >= 0.15)
     assert lo <= auroc(p[H0 >= 0.15], p[H0 < 0.15]) <= hi and hi - lo < 0.3
     assert np.isnan(bootstrap_auroc(p, np.zeros(40, bool))[0])
+
+
+def test_benchmark_per_view_table(tmp_path):
+    """benchmarks.ambiguity's ambiguity_views.csv: one row per held-out view with the assessor's
+    p_amb, the first draw's labels, the view's rendered state and its noise-redraw rates (NaN
+    without redraws), so a later analysis needs no rerun."""
+    import csv
+
+    from activepose_envs.objects import resolve_object
+    from activepose_envs.perception.views import ViewSampler
+    from benchmarks.ambiguity import VIEW_COLUMNS, per_view_rows, write_view_table
+
+    part = resolve_object("bolt_plate")
+    with ViewSampler(part) as vs:
+        rng = np.random.default_rng(0)
+        views = [(vs.sample(rng), None) for _ in range(3)]
+    p, H, wrong = np.array([0.9, 0.2, 0.6]), np.array([0.4, 0.01, 0.15]), np.array([True, False, False])
+    Hr = np.array([[0.5, 0.0], [0.0, np.nan], [0.1, 0.1]])
+    Wr = np.array([[1.0, 0.0], [0.0, np.nan], [0.0, 0.0]])
+    rows = per_view_rows("bolt_plate", views, p, H, wrong, Hr, Wr, np.array([0.3, 0.0, np.nan]), 0.15)
+    assert [len(r) for r in rows] == [len(VIEW_COLUMNS)] * 3
+    col = {c: [r[i] for r in rows] for i, c in enumerate(VIEW_COLUMNS)}
+    assert col["p_amb"] == [0.9, 0.2, 0.6] and col["ambiguous"] == [True, False, True]
+    assert col["top1_wrong"] == [True, False, False]
+    assert col["redraw_ambiguous_rate"][:2] == [0.5, 0.0] and col["redraw_ambiguous_rate"][2] == 0.0
+    assert col["redraw_wrong_rate"][:2] == [0.5, 0.0]  # a view's invalid redraw is left out of its rate
+    assert col["stable_index"] == [v.stable_index for v, _ in views]
+    assert col["feature_visible"] == [bool(v.feature_visible) for v, _ in views]
+    none = per_view_rows("bolt_plate", views, p, H, wrong, np.zeros((3, 0)), np.zeros((3, 0)), np.full(3, np.nan), 0.15)
+    assert all(np.isnan(r[VIEW_COLUMNS.index("redraw_ambiguous_rate")]) for r in none)
+    write_view_table(rows, tmp_path / "views.csv")
+    with open(tmp_path / "views.csv") as f:
+        back = list(csv.reader(f))
+    assert tuple(back[0]) == VIEW_COLUMNS and len(back) == 4 and back[1][0] == "bolt_plate"
