@@ -7,8 +7,11 @@
     rerun episode.rrd
 
 Policies: for ``ActivePose/Track*-v0`` ``pose_servo`` (PBVS), ``world_camera`` (the fixed
-world camera tracks; the env is made with ``tracker_camera="world"``) and ``expert`` (the
-privileged scripted teleoperator); for ``ActivePose/Estimation-v0`` ``candidates``
+world camera tracks; the env is made with ``tracker_camera="world"``), ``expert`` (the
+privileged scripted teleoperator) and ``diffusion`` (the shipped diffusion-policy tracker,
+:class:`policies.tracking.diffusion.DiffusionTracker` with its default checkpoint and settings,
+its sampling noise seeded with ``--seed`` as in ``benchmarks.tracking``;
+loads torch); for ``ActivePose/Estimation-v0`` ``candidates``
 (:class:`CandidateTourPolicy`, a viewer demonstration, not an estimator).
 
 A policy that implements ``viz_extras()`` (:class:`activepose_envs.viz.recorder.VizSource`)
@@ -28,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 ESTIMATION_POLICIES = ("candidates",)
-TRACKING_POLICIES = ("pose_servo", "world_camera", "expert")
+TRACKING_POLICIES = ("pose_servo", "world_camera", "expert", "diffusion")
 
 
 class CandidateTourPolicy:
@@ -133,6 +136,10 @@ def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: 
         if policy == "world_camera":
             kwargs["tracker_camera"] = "world"
         env = gym.make(env_id, **kwargs)
+        if policy == "diffusion":
+            from policies.tracking.diffusion import DiffusionTracker
+
+            return env, DiffusionTracker(seed=seed)  # the sampling noise benchmarks.tracking gives this trial
         pol = {"pose_servo": PoseServoPolicy, "world_camera": WorldCameraPolicy}.get(policy)
         return env, (pol() if pol is not None else ScriptedExpert(env, seed=seed))
     raise ValueError(f"unknown env {env_id!r}; use ActivePose/Estimation-v0 or ActivePose/Track*-v0")

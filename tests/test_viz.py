@@ -256,6 +256,35 @@ def test_inspect_cli_writes_an_rrd_with_the_policy_extras(tmp_path, capsys):
         inspect_main(["--env", "ActivePose/Estimation-v0", "--policy", "expert", "--out", str(out)])
 
 
+def test_inspect_replays_a_lost_trial_of_the_shipped_tracker_and_names_what_hid_the_part(tmp_path, capsys):
+    """``--policy diffusion`` runs the shipped checkpoint with the trial's sampling seed, so a Table II
+    trial it loses (random motion, peg, seed 10011: the hand and the arm's wrist close over the part)
+    replays; the invalid event names the bodies that hide the part."""
+    out = tmp_path / "lost.rrd"
+    assert inspect_main(["--env", "ActivePose/TrackRandom-v0", "--policy", "diffusion", "--object", "peg",
+                         "--seed", "10011", "--out", str(out), "--render-size", "80x60", "--no-depth",
+                         "--image-every", "50"]) == 0
+    assert "success=False" in capsys.readouterr().out
+    texts = [v[0] for _, v in Rrd(out).temporal("/tracking/events", "TextLog:text")]
+    invalid = [t for t in texts if "tracker invalid" in t]
+    assert invalid and "hidden by manip/" in invalid[0], texts
+
+
+def test_tracking_info_says_what_hides_the_part():
+    """``info["hidden_by"]``: body name -> share of the part's camera-facing surface it hides, largest
+    first; the hand that carries the part hides some of it, and what is hidden and what is visible
+    never add up to more than the whole."""
+    env = gym.make("ActivePose/TrackRandom-v0", object="peg")
+    obs, info = env.reset(seed=10011)
+    for _ in range(3):
+        hidden = info["hidden_by"]
+        assert hidden and all(isinstance(k, str) and 0.0 < v <= 1.0 for k, v in hidden.items())
+        assert list(hidden.values()) == sorted(hidden.values(), reverse=True)
+        assert any(k.startswith("manip/") for k in hidden)
+        assert info["visible_fraction"] + sum(hidden.values()) <= 1.0 + 1e-9
+        obs, _, _, _, info = env.step(obs["agent_pos"])  # hold the flange where it is
+
+
 def test_recorder_needs_exactly_one_kind_of_sink():
     class Dummy(gym.Env):
         observation_space = action_space = gym.spaces.Discrete(2)

@@ -25,6 +25,11 @@ sensing arm moves its wrist camera to keep the part in view.
 * Pose-loss (paper): more than ``max_invalid`` (10) consecutive invalid frames, or the part's
   centre leaving the camera's field of view. It terminates the episode; success = all ``N``
   (200) steps without pose-loss.
+* Info: ``pose_valid``, ``in_fov``, ``visible_fraction`` (of the part's camera-facing surface),
+  ``hidden_by`` (body name -> the share of that surface it hides, e.g. ``{"manip/link7": 0.42}``:
+  what blocks the view, largest first), ``occluded_by_occluder``, ``invalid_run``, ``pose_loss``,
+  ``action_clipped``, ``t``, ``is_success``, ``ik`` (the step's IK result) and ``privileged``
+  (the true ``T_base_obj``).
 """
 
 from __future__ import annotations
@@ -348,13 +353,14 @@ class TrackingEnv(gym.Env):
         K = self.wrist_K_full if self.tracker_camera == "wrist" else self.world_K
         vis = self.visibility.compute(self.data, T_wc, K)
         valid = vis.in_fov and vis.visible_fraction >= self.config.min_visible_fraction
+        hidden = self._hidden_by(vis)
         T_wo = self.T_world_obj_true()
         if self.tracker == "estimator":
             if not self._last_valid:  # start from the true pose: the disambiguated result of active estimation
                 self._last_pose = self.T_base_world @ T_wo
             T_bo, est_valid = self._track_with_estimator(T_wc)
             return T_bo, bool(est_valid and vis.in_fov), {"visible_fraction": vis.visible_fraction,
-                                                          "in_fov": vis.in_fov,
+                                                          "in_fov": vis.in_fov, "hidden_by": hidden,
                                                           "occluded_by_occluder": False}
         if self.noise:
             n = self.tracker_noise
@@ -364,8 +370,15 @@ class TrackingEnv(gym.Env):
         freed = (vis.n_visible + vis.blocked_by.get(self._occluder_body, 0)) / max(vis.n_front, 1)
         by_occluder = (not valid) and vis.in_fov and freed >= self.config.min_visible_fraction
         return self.T_base_world @ T_wo, bool(valid), {"visible_fraction": vis.visible_fraction,
-                                                        "in_fov": vis.in_fov,
+                                                        "in_fov": vis.in_fov, "hidden_by": hidden,
                                                         "occluded_by_occluder": bool(by_occluder)}
+
+    def _hidden_by(self, vis) -> dict[str, float]:
+        """Body name -> the share of the part's camera-facing surface samples it hides, largest first."""
+        n = max(vis.n_front, 1)
+        items = sorted(((c, b) for b, c in vis.blocked_by.items() if c > 0), reverse=True)
+        return {(mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or f"body{int(b)}"): c / n
+                for c, b in items}
 
     def _observe(self, T_base_obj: NDArray, valid: bool) -> dict[str, Any]:
         if valid:
@@ -408,6 +421,7 @@ class TrackingEnv(gym.Env):
             "pose_valid": bool(valid),
             "in_fov": bool(tinfo["in_fov"]),
             "visible_fraction": float(tinfo["visible_fraction"]),
+            "hidden_by": dict(tinfo["hidden_by"]),
             "occluded_by_occluder": tinfo["occluded_by_occluder"],
             "invalid_run": self._invalid_run,
             "pose_loss": bool(pose_loss),

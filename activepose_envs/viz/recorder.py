@@ -43,7 +43,8 @@ Entity paths (spatial ones in the world frame, metres; poses named ``T_<to>_<fro
   (``obs_type="pixels_state"``).
 * ``tracking/metrics/<name>`` — ``visible_fraction``, ``pose_valid``, ``invalid_run``,
   ``action_clipped``, ``estimate_error_mm``, ``camera_distance_m``; ``tracking/events`` —
-  tracker invalid (with the cause) / valid again, pose loss, completion.
+  tracker invalid (with the cause and the bodies that hide the part, ``info["hidden_by"]``) /
+  valid again, pose loss, completion.
 * Hooks (tracking): ``tracking/horizon`` (a predicted horizon: line + points) and
   ``tracking/tail`` (its executed part).
 
@@ -416,8 +417,10 @@ class _TrackingLogger(_EpisodeLogger):
             else:
                 cause = "occluder" if info.get("occluded_by_occluder") else (
                     "out of view" if not info.get("in_fov", True) else "too little visible")
+                hidden = ", ".join(f"{name} {share:.2f}" for name, share in list(info.get("hidden_by", {}).items())[:3])
                 r.rec.log(TRK_EVENTS, rr.TextLog(
-                    f"step {ev.step}: tracker invalid ({cause}; visible {info.get('visible_fraction', 0):.2f})",
+                    f"step {ev.step}: tracker invalid ({cause}; visible {info.get('visible_fraction', 0):.2f}"
+                    + (f"; hidden by {hidden}" if hidden else "") + ")",
                     level=rr.TextLogLevel.WARN))
             self._valid = valid
 
