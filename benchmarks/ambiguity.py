@@ -205,6 +205,14 @@ def bootstrap_auroc(score: np.ndarray, label: np.ndarray, n: int = 2000, seed: i
     return float(lo), float(hi)
 
 
+def redraw_rates(Hr: np.ndarray, Wr: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each view's rate of the entropy label (``H >= threshold``) and of a wrong top-1 over its redraws
+    ``Hr``/``Wr`` (views x draws), invalid redraws (NaN) left out; NaN for a view with none."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no valid redraw: NaN (mean of nothing)
+        return np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1), np.nanmean(Wr, axis=1)
+
+
 def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray, Wr: np.ndarray,
                   Hc: np.ndarray, Wc: np.ndarray, threshold: float) -> dict[str, float]:
     """The sensor-noise columns (module docstring) from the assessor's ``p``, the first draw's
@@ -234,10 +242,7 @@ def noise_columns(p: np.ndarray, H0: np.ndarray, W0: np.ndarray, Hr: np.ndarray,
     ce_ok, cw_ok = [c for c in ce if not np.isnan(c)], [c for c in cw if not np.isnan(c)]
     # the image-only oracle: each view's own rate of the label over the redraws (what a model that
     # sees only the view could at best know: its probability of the label) against the first draw's
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no valid redraw: NaN (mean of nothing)
-        r_ent = np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1)
-        r_wrong = np.nanmean(Wr, axis=1)
+    r_ent, r_wrong = redraw_rates(Hr, Wr, threshold)
     ok_e, ok_w = ~np.isnan(r_ent), ~np.isnan(r_wrong)
     return {"flips": float(np.mean(flips)), "ceil_ent": float(np.mean(ce_ok)) if ce_ok else nan,
             "ceil_wrong": float(np.mean(cw_ok)) if cw_ok else nan,
@@ -501,11 +506,7 @@ def per_view_rows(part_name: str, views, p: np.ndarray, H: np.ndarray, wrong: np
     the first draw, the view's rendered state and its noise-redraw rates (NaN without redraws)."""
     from policies.assessors.view_state import state_row
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # no redraws (or none valid): NaN rates
-        r_amb = np.nanmean(np.where(np.isnan(Hr), np.nan, Hr >= threshold), axis=1) if Hr.shape[1] else \
-            np.full(len(H), np.nan)
-        r_wrong = np.nanmean(Wr, axis=1) if Wr.shape[1] else np.full(len(H), np.nan)
+    r_amb, r_wrong = redraw_rates(Hr, Wr, threshold)
     out = []
     for i, (v, _) in enumerate(views):
         s = state_row(v)

@@ -421,7 +421,7 @@ class TrackingEnv(gym.Env):
             "pose_valid": bool(valid),
             "in_fov": bool(tinfo["in_fov"]),
             "visible_fraction": float(tinfo["visible_fraction"]),
-            "hidden_by": dict(tinfo["hidden_by"]),
+            "hidden_by": tinfo["hidden_by"],
             "occluded_by_occluder": tinfo["occluded_by_occluder"],
             "invalid_run": self._invalid_run,
             "pose_loss": bool(pose_loss),
