@@ -272,3 +272,30 @@ def test_dagger_recording_executes_the_learner_and_stores_the_experts_labels(tmp
         TakeoverConfig(hold_steps=0)
     with pytest.raises(SystemExit):  # DAgger and DART together are refused by the command
         record.main(["--root", str(tmp_path / "bad"), "--state-only", "--dagger", "x", "--perturb-rot-deg", "2"])
+
+
+def test_recording_only_the_start_keeps_the_full_motions_first_steps(tmp_path):
+    """``max_steps`` records the first N steps of the scenario's motion (not a shorter motion):
+    the frames equal the full episode's first N frames, and the cut episode counts as a success."""
+    env = gym.make("ActivePose/TrackRandom-v0", config=TrackingConfig(n_steps=20))
+    full_rec = DemoRecorder(tmp_path / "full", "local/full", image_size=None)
+    full = full_rec.record_episode(env, ScriptedExpert(env, seed=5), seed=5, task=TASKS["random"])
+    full_rec.finalize()
+    cut_rec = DemoRecorder(tmp_path / "cut", "local/cut", image_size=None)
+    cut = cut_rec.record_episode(env, ScriptedExpert(env, seed=5), seed=5, task=TASKS["random"], max_steps=8)
+    cut_rec.finalize()
+    assert full.saved and full.frames == 20
+    assert cut.saved and cut.success and cut.frames == 8
+    a = LeRobotDataset("local/full", root=tmp_path / "full")
+    b = LeRobotDataset("local/cut", root=tmp_path / "cut")
+    assert b.num_frames == 8
+    for key in ("observation.state", "observation.environment_state", "action"):
+        np.testing.assert_allclose(np.stack([b[i][key].numpy() for i in range(8)]),
+                                   np.stack([a[i][key].numpy() for i in range(8)]), atol=1e-6)
+    with pytest.raises(ValueError, match="max_steps"):
+        cut_rec.record_episode(env, ScriptedExpert(env, seed=5), seed=5, task=TASKS["random"], max_steps=0)
+    env.close()
+    from policies.teleop import record
+
+    with pytest.raises(SystemExit):  # argparse error naming the flag
+        record.main(["--root", str(tmp_path / "bad"), "--state-only", "--max-steps", "0"])

@@ -115,7 +115,8 @@ class DemoRecorder:
     def record_episode(self, env, policy, seed: int, task: str,
                        keep_failed: bool = False, on_step: Callable[[int], None] | None = None,
                        perturbation: ActionPerturbation | None = None,
-                       executor: DAggerExecutor | None = None) -> EpisodeOutcome:
+                       executor: DAggerExecutor | None = None,
+                       max_steps: int | None = None) -> EpisodeOutcome:
         """Run one episode of ``policy`` in ``env`` (``obs_type="pixels_state"``) and save it.
 
         Failed episodes (pose-loss) are discarded unless ``keep_failed``. With ``perturbation``
@@ -124,7 +125,12 @@ class DemoRecorder:
         (DAgger, :mod:`policies.teleop.dagger`; ``policy`` is then the expert that labels) the env
         executes what the executor chooses (the learner's target, or the expert's when it takes
         over) and the recorded ``action`` is ``policy``'s label for the visited state.
+        With ``max_steps`` only the first ``max_steps`` control steps of the scenario's motion
+        are recorded (the motion itself is the full episode's); the episode then counts as
+        successful when the part was not lost by then.
         """
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 (or None for the whole episode), got {max_steps}")
         if perturbation is not None and executor is not None:
             raise ValueError("use either a DART perturbation or a DAgger executor, not both")
         obs, info = env.reset(seed=seed)
@@ -160,6 +166,9 @@ class DemoRecorder:
                 if on_step:
                     on_step(n)
                 if terminated or truncated:
+                    break
+                if max_steps is not None and n >= max_steps:
+                    info = {**info, "is_success": True}  # the part is still tracked at the cut
                     break
         except BaseException:
             self.dataset.clear_episode_buffer()

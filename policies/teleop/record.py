@@ -2,7 +2,7 @@
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
-        [--state-only] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
+        [--state-only] [--max-steps N] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
         [--dagger CHECKPOINT [--takeover-visible 0.5] [--takeover-distance-mm 60]
          [--takeover-off-axis-deg 15] [--takeover-hold 10]]
 
@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--object", default="flange")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="record only the first N control steps of each episode's motion (e.g. its start)")
     ap.add_argument("--max-tries", type=int, default=40, help="per scenario, for the expert's failures")
     ap.add_argument("--teleop", choices=["expert", "keyboard"], default="expert")
     ap.add_argument("--state-only", action="store_true", help="no wrist video (poses and actions only)")
@@ -75,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
 
     add_expert_arguments(ap)
     args = ap.parse_args(argv)
+    if args.max_steps is not None and args.max_steps < 1:
+        ap.error(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.max_steps is not None and args.teleop == "keyboard":
+        ap.error("--max-steps applies to the scripted expert's episodes, not --teleop keyboard")
     try:
         perturb_cfg = PerturbationConfig(rot_deg=args.perturb_rot_deg, pos_m=args.perturb_pos_mm / 1000.0,
                                          tau_s=args.perturb_tau)
@@ -149,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                     expert = ScriptedExpert(env, expert_cfg, seed=seed)
                     executor = DAggerExecutor(learner, expert, takeover)
                     out = recorder.record_episode(env, expert, seed=seed, task=TASKS[sc], keep_failed=True,
-                                                  executor=executor)
+                                                  executor=executor, max_steps=args.max_steps)
                     out_saved = out.saved
                     st = executor.stats
                     print(f"{args.object} {sc}: seed {seed}: saved ({out.frames} frames, "
@@ -157,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{st.takeovers} take-overs {st.reasons})", flush=True)
                 else:
                     out = recorder.record_episode(env, ScriptedExpert(env, expert_cfg, seed=seed), seed=seed, task=TASKS[sc],
-                                                  perturbation=perturbation)
+                                                  perturbation=perturbation, max_steps=args.max_steps)
                     out_saved = out.saved
                     print(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
                           f"({out.frames} frames)", flush=True)
