@@ -91,11 +91,28 @@ def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object
     for r in rows:
         lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
     text = "\n".join(lines) + "\n" + "".join(sec if sec.endswith("\n") else sec + "\n" for sec in sections)
+    write_markdown(md_path, text, notes)
+    return csv_path, md_path
+
+
+def write_markdown(md_path: pathlib.Path, text: str, notes: str | None = None) -> pathlib.Path:
+    """Write the generated ``text`` to ``md_path`` followed by the hand-written notes of the file it
+    replaces (:func:`hand_notes`, or ``notes`` when the caller read them first), so that a rerun
+    does not drop what was written about earlier runs.
+
+    Raises:
+        ValueError: a line of ``text`` starts with :data:`NOTES_HEADING`, which would make the next
+            rerun keep generated text as notes.
+    """
+    md_path = pathlib.Path(md_path)
+    if notes is None:
+        notes = hand_notes(md_path)
     if any(line.startswith(NOTES_HEADING) for line in text.splitlines()):
         raise ValueError(f"a generated section of {md_path.name} starts a line with {NOTES_HEADING!r}, "
                          "which marks the hand-written notes: name it otherwise")
+    text = text if text.endswith("\n") else text + "\n"
     md_path.write_text(text + ("\n" + notes if notes else ""))
-    return csv_path, md_path
+    return md_path
 
 
 def _fmt(v: object) -> str:

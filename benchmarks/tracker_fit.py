@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from benchmarks.common import provenance
+from benchmarks.common import provenance, write_markdown
 
 
 def _load(repo_id: str, root: pathlib.Path) -> dict[str, np.ndarray]:
@@ -159,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", type=int, default=5, help="evaluate every N-th frame (>= 1)")
     ap.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
     ap.add_argument("--seed", type=int, default=0, help="the diffusion sampling noise")
-    ap.add_argument("--out", type=pathlib.Path, default=None, help="also write this markdown table")
+    ap.add_argument("--out", type=pathlib.Path, default=None,
+                    help="also write this markdown table (a rewrite keeps the file's hand-written notes, "
+                         "from its first '## Notes' heading on)")
     ap.add_argument("--ridge-train-root", type=pathlib.Path, default=None,
                     help="also score a ridge regression fitted on this dataset (how predictable the targets are)")
     ap.add_argument("--ridge-train-repo-id", default=None)
@@ -216,8 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     if args.out is not None:
         head = provenance("benchmarks.tracker_fit")
-        args.out.write_text(f"# Open-loop fit of the diffusion tracker\n\n{head}\n- dataset: `{args.dataset_root}` "
-                            f"(`{args.repo_id}`), every {args.every}th frame, sampling seed {args.seed}\n\n{table}\n")
+        write_markdown(args.out, f"# Open-loop fit of the diffusion tracker\n\n{head}\n- dataset: `{args.dataset_root}` "
+                                 f"(`{args.repo_id}`), every {args.every}th frame, sampling seed {args.seed}\n\n{table}\n")
         print(f"wrote {args.out}")
     return 0
 
