@@ -82,7 +82,6 @@ def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object
     out = pathlib.Path(out_dir or RESULTS_DIR)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / f"{name}.csv", out / f"{name}.md"
-    notes = hand_notes(md_path)
     with open(csv_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -91,26 +90,24 @@ def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object
     for r in rows:
         lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
     text = "\n".join(lines) + "\n" + "".join(sec if sec.endswith("\n") else sec + "\n" for sec in sections)
-    write_markdown(md_path, text, notes)
+    write_markdown(md_path, text)
     return csv_path, md_path
 
 
-def write_markdown(md_path: pathlib.Path, text: str, notes: str | None = None) -> pathlib.Path:
+def write_markdown(md_path: pathlib.Path, text: str) -> pathlib.Path:
     """Write the generated ``text`` to ``md_path`` followed by the hand-written notes of the file it
-    replaces (:func:`hand_notes`, or ``notes`` when the caller read them first), so that a rerun
-    does not drop what was written about earlier runs.
+    replaces (:func:`hand_notes`), so that a rerun does not drop what was written about earlier runs.
 
     Raises:
         ValueError: a line of ``text`` starts with :data:`NOTES_HEADING`, which would make the next
             rerun keep generated text as notes.
     """
     md_path = pathlib.Path(md_path)
-    if notes is None:
-        notes = hand_notes(md_path)
     if any(line.startswith(NOTES_HEADING) for line in text.splitlines()):
         raise ValueError(f"a generated section of {md_path.name} starts a line with {NOTES_HEADING!r}, "
                          "which marks the hand-written notes: name it otherwise")
     text = text if text.endswith("\n") else text + "\n"
+    notes = hand_notes(md_path)
     md_path.write_text(text + ("\n" + notes if notes else ""))
     return md_path
 
