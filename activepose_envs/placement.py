@@ -61,6 +61,11 @@ class PlacementSample:
     exact_view: bool = False
     #: the canonical entropy of the intended first view (high_entropy placement), if known
     expected_entropy: float | None = None
+    #: which of the env's stable poses the part was put in (None: not a stable pose)
+    rest_index: int | None = None
+    #: the placement already judged the configuration: resolvable by some reachable view
+    #: (:mod:`activepose_envs.resolvability`) or not; None: not judged
+    resolvable: bool | None = None
 
 
 class Placement(Protocol):
@@ -88,10 +93,13 @@ class RandomPlacement:
         el = np.radians(rng.uniform(*self.elevation_deg))
         az = np.radians(rng.uniform(*self.azimuth_deg))
         d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        return PlacementSample(T, d, float(rng.uniform(*self.standoff)))
+        return PlacementSample(T, d, float(rng.uniform(*self.standoff)), rest_index=i)
 
 
 _PLACEMENTS: dict[str, Callable[[], Placement]] = {"random": RandomPlacement}
+#: placements that register themselves when first asked for: name -> the module that does
+_LAZY: dict[str, str] = {"high_entropy": "activepose_envs.perception.high_entropy",
+                         "hidden_feature": "activepose_envs.perception.high_entropy"}
 
 
 def register_placement(name: str, factory: Callable[[], Placement]) -> None:
@@ -99,13 +107,17 @@ def register_placement(name: str, factory: Callable[[], Placement]) -> None:
     _PLACEMENTS[name] = factory
 
 
+def available_placements() -> list[str]:
+    """Every placement name ``make_placement`` accepts (registered or registering on first use)."""
+    return sorted(set(_PLACEMENTS) | set(_LAZY))
+
+
 def make_placement(name: str) -> Placement:
     """Instantiate a registered placement strategy, with a clear error for unknown names."""
-    if name == "high_entropy" and name not in _PLACEMENTS:
-        from .perception import high_entropy  # noqa: F401  (registers itself)
+    if name in _LAZY and name not in _PLACEMENTS:
+        import importlib
+
+        importlib.import_module(_LAZY[name])  # registers itself
     if name not in _PLACEMENTS:
-        extra = ""
-        if name == "high_entropy":
-            extra = " 'high_entropy' registers itself from activepose_envs.perception.high_entropy."
-        raise ValueError(f"unknown placement {name!r}; available: {sorted(_PLACEMENTS)}.{extra}")
+        raise ValueError(f"unknown placement {name!r}; available: {available_placements()}")
     return _PLACEMENTS[name]()

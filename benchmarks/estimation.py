@@ -1,14 +1,18 @@
 """Active pose estimation in simulation: the paper's Tables I, III and IV.
 
-    python -m benchmarks.estimation [--methods fixed_view,random_nbv,entropy_nbv,assessor_nbv,activepose]
-        [--ablations] [--placements random,high_entropy] [--objects flange,keyed_shaft,bolt_plate,peg,<cad.stl>]
+    python -m benchmarks.estimation [--methods fixed_view,random_nbv,entropy_nbv,assessor_nbv,activepose_paper,activepose]
+        [--ablations] [--placements high_entropy,random,hidden_feature] [--objects flange,keyed_shaft,bolt_plate,peg,<cad.stl>]
         [--trials 25] [--seed 0] [--workers 2] [--assessor embedded|vlm] [--timing N] [--out DIR]
 
 A trial is one ``ActivePose/Estimation-v0`` episode (D435 noise on, NBV budget L = 3) of
 one (object, placement, seed); every method runs on the same seeds (paired: same placement,
 same first view, same depth noise, same candidate sampler seed). SR = the final pose within
 5 mm and 5 deg of the truth (plain pose error, as the env scores it); #NBV = executed NBV
-moves per trial. ``--ablations`` adds Table III's rows: lambda in {0.3, 0.9} (0 and 1 are
+moves per trial. ``activepose`` is the default agent (episode posterior, posterior NBV, posterior
+stop; :mod:`policies.estimation.agent`), ``activepose_paper`` the paper's Alg. 1. A placement a part
+cannot be drawn in (``hidden_feature`` of a part without near-symmetries) is reported and skipped.
+``--ablations`` adds Table III's rows: each of the default agent's three changes alone on top of
+Alg. 1, lambda in {0.3, 0.9} (0 and 1 are
 Assessor-NBV and Entropy-NBV), and the embedded assessor trained on the 2+2 canonical
 exemplars only or on 2+2 random ones (with ``--assessor vlm``: the text-only prompt and
 random exemplars), ActivePose stopping only when also H < 0.15, and ActivePose with the embedded
@@ -38,26 +42,34 @@ from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
 
-BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose"]
-TABLE_I_EXTRA = ["activepose_stopH"]  # our variant, shown in Table I too
-ABLATIONS_EMBEDDED = ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
+BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
+TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
+#: Table III: the default agent's changes, one at a time on top of the paper's Alg. 1
+CHANGE_ABLATIONS = ["activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop"]
+ABLATIONS_EMBEDDED = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
                       "activepose_stopH", "activepose_cnn"]
-ABLATIONS_VLM = ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
+ABLATIONS_VLM = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
                  "activepose_stopH"]
 LABELS = {
     "fixed_view": "Fixed-View", "random_nbv": "Random-NBV", "entropy_nbv": "Entropy-NBV",
-    "assessor_nbv": "Assessor-NBV (lambda=0)", "activepose": "ActivePose (ours)",
+    "assessor_nbv": "Assessor-NBV (lambda=0)", "activepose_paper": "ActivePose (paper Alg. 1)",
+    "activepose": "ActivePose (ours: posterior)",
+    "activepose_memory": "Alg. 1 + episode posterior (memory) only",
+    "activepose_posterior_nbv": "Alg. 1 + posterior NBV scoring only",
+    "activepose_posterior_stop": "Alg. 1 + posterior stop only",
     "activepose_lam0.3": "ActivePose lambda=0.3", "activepose_lam0.9": "ActivePose lambda=0.9",
     "activepose_ex_canonical": "ActivePose, embedded on 2+2 canonical exemplars",
     "activepose_ex_random": "ActivePose, embedded on 2+2 random exemplars",
     "activepose_text_only": "ActivePose, VLM text-only prompt",
     "activepose_random_exemplars": "ActivePose, VLM random exemplars",
-    "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15",
+    "activepose_stopH": "Alg. 1, stop needs p_amb < tau and H < 0.15",
     "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
 }
 DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
 UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
 
+
+PLACEMENTS = "high_entropy,random,hidden_feature"
 
 #: Ablations that are ActivePose with another assessor: method -> EmbeddedConfig fields / VLM prompt.
 EMBEDDED_VARIANTS = EMBEDDED_ASSESSOR_VARIANTS
@@ -96,6 +108,9 @@ class MemoEstimator:
 
     def track(self, previous_pose, obs):
         return self.estimator.track(previous_pose, obs)
+
+    def score_poses(self, obs, poses, **kwargs):
+        return self.estimator.score_poses(obs, poses, **kwargs)
 
     def clear(self) -> None:
         self._memo.clear()
@@ -158,7 +173,7 @@ def _setup(obj: str, placement: str, assessor_kind: str):
     key = (obj, placement, assessor_kind)
     if key not in _CACHE:
         part = resolve_object(obj)
-        env = gym.make("ActivePose/Estimation-v0", object=part, placement=placement)
+        env = gym.make("ActivePose/Estimation-v0", object=part, placement=placement, report_resolvable=True)
         est = MemoEstimator(RenderCompareEstimator(part))
         _CACHE[key] = {"part": part, "env": env, "est": est, "agents": {}, "assessors": {}}
     return _CACHE[key]
@@ -174,7 +189,7 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
             if ak not in ctx["assessors"]:
                 ctx["assessors"][ak] = build_assessor(ctx["part"], ctx["est"].estimator, assessor_kind, method)
             assessor = ctx["assessors"][ak]
-        base = "activepose" if method in ASSESSOR_VARIANTS else method
+        base = "activepose_paper" if method in ASSESSOR_VARIANTS else method
         ctx["agents"][method] = make_agent(base, ctx["part"], assessor=assessor, estimator=ctx["est"])
     return ctx["agents"][method]
 
@@ -186,9 +201,12 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 #: but Fixed-View asks it (the stop rule p_amb < tau), so they are rerun; Fixed-View's version 2
 #: trials still stand (:data:`CARRIED`). 4: the embedded assessor's geometry stage
 #: (``EmbeddedConfig.view_state``, on by default): again every method but Fixed-View is rerun.
-RESULTS_VERSION = 4
+#: 5: placements that say what they are (``high_entropy`` only resolvable configurations,
+#: ``hidden_feature`` new, ``random`` reports resolvability), ``activepose`` is the posterior
+#: agent and ``activepose_paper`` Alg. 1: nothing earlier carries over.
+RESULTS_VERSION = 5
 #: Earlier versions whose trials of these methods still stand (nothing they run changed since).
-CARRIED: dict[int, tuple[str, ...]] = {2: ("fixed_view",), 3: ("fixed_view",)}
+CARRIED: dict[int, tuple[str, ...]] = {}
 
 
 def current_record(r: dict) -> dict | None:
@@ -201,12 +219,56 @@ def current_record(r: dict) -> dict | None:
     return {**r, "methods": keep} if keep else None
 
 
+def oracle_within_g(ctx: dict, seed: int) -> dict:
+    """The view oracle of one trial: is there a resolving view among G's candidates around the
+    first view (the true pose, the twin rule of :mod:`activepose_envs.resolvability`), and is the
+    configuration resolvable from anywhere reachable (``info["resolvable"]``)?"""
+    from activepose_envs.geometry import invert
+    from activepose_envs.object_scene import ObjectScene, ObjectSceneConfig
+    from activepose_envs.resolvability import part_symmetries, view_resolves
+    from policies.estimation import make_agent
+
+    env = ctx["env"].unwrapped
+    obs, info = env.reset(seed=seed)
+    if "oracle" not in ctx:
+        ctx["oracle"] = {"agent": make_agent("activepose_paper", ctx["part"], assessor=_NO_ASSESS, estimator=ctx["est"]),
+                         "S": part_symmetries(ctx["part"]),
+                         "scene": ObjectScene(ctx["part"].mesh, ObjectSceneConfig(max_size=(env.width, env.height)))}
+    o = ctx["oracle"]
+    agent = o["agent"]
+    agent.reset(seed=seed)
+    T_obj = info["privileged"]["T_base_obj"]
+    T_cam = np.asarray(obs["camera_pose"], dtype=float)
+    cset = agent.generator.generate(T_cam, (T_obj @ agent._centre)[:3], agent._agent_qpos(obs, T_obj), agent.rng)
+    within = False
+    for c in cset.candidates:
+        T_cam_base = invert(c.T_base_cam)
+        if view_resolves(o["scene"], T_cam_base @ T_obj, T_cam_base @ env.T_base_world, o["S"], env.intrinsics)[0]:
+            within = True
+            break
+    return {"resolvable": info.get("resolvable"), "within_G": bool(within) if len(o["S"]) else True,
+            "n_candidates": len(cset.candidates)}
+
+
+class _NoAssessor:
+    def assess(self, crops):  # pragma: no cover - the oracle never assesses
+        raise RuntimeError("the view oracle does not assess ambiguity")
+
+
+_NO_ASSESS = _NoAssessor()
+
+
 def run_trial(job: dict) -> dict:
     """All methods of one (object, placement, seed) trial, in this worker process."""
     ctx = _setup(job["object"], job["placement"], job["assessor"])
     ctx["est"].clear()
     out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
            "seed": job["seed"], "assessor": job["assessor"], "version": RESULTS_VERSION, "methods": {}}
+    try:
+        out["oracle"] = oracle_within_g(ctx, job["seed"])
+    except RuntimeError as e:  # e.g. hidden_feature of a part every configuration of which is resolvable
+        out["skipped"] = str(e)
+        return out
     for m in job["methods"]:
         agent = _agent(ctx, m, job["assessor"])
         t0 = time.perf_counter()
@@ -214,12 +276,21 @@ def run_trial(job: dict) -> dict:
         info = tr.info
         out["methods"][m] = {
             "success": bool(info.get("is_success", False)),
+            "pose_correct": bool(info.get("pose_correct", False)),
+            "correct_up_to_symmetry": bool(info.get("pose_correct_up_to_symmetry", False)),
+            "reported_ambiguous": bool(info.get("reported_ambiguous", False)),
+            "confident_wrong": bool(info.get("confident_wrong", False)),
+            "resolvable": info.get("resolvable"),
             "moves": tr.moves,
             "rejected_moves": tr.rejected_moves,
+            "lost_moves": tr.lost_moves,
+            "final_entropy": float(tr.final_entropy),
             "trans_mm": float(info["pose_error"]["trans_mm"]),
             "rot_deg": float(info["pose_error"]["rot_deg"]),
             "sym_rot_deg": float(info["pose_error"]["sym_rot_deg"]),
-            "views": [{"p_amb": v.p_amb, "H": v.entropy, "decision": v.decision,
+            "nbv_ms": [v.timings_ms["nbv_evaluation"] for v in tr.views if "nbv_evaluation" in v.timings_ms],
+            "views": [{"p_amb": v.p_amb, "H": v.entropy, "H_view": v.view_entropy, "decision": v.decision,
+                       "lost": v.lost_reason,
                        "chosen": v.chosen, "n_candidates": len(v.candidates),
                        "chosen_S": (v.candidates[v.chosen].score if v.chosen is not None else None)}
                       for v in tr.views],
@@ -283,6 +354,29 @@ def _collect(records: list[dict], methods: list[str]) -> dict:
             if m in methods:
                 by[(m, r["placement"], r["object"])][r["seed"]] = res
     return by
+
+
+def _oracle_by(records: list[dict]) -> dict:
+    """(placement, object, seed) -> the trial's view oracle (:func:`oracle_within_g`)."""
+    return {(r["placement"], r["object"], r["seed"]): r["oracle"] for r in records if r.get("oracle")}
+
+
+def sign_tests(by: dict, placement: str, objs: list[str], ours: str, others: list[str]) -> list[list]:
+    """Paired sign tests of ``ours`` against each method on one placement: trials only ours
+    solves, only the other solves, and the two-sided binomial p-value."""
+    from scipy.stats import binomtest
+
+    rows = []
+    for m in others:
+        pairs = [(by[(ours, placement, o)][sd]["success"], by[(m, placement, o)][sd]["success"])
+                 for o in objs for sd in by[(ours, placement, o)] if sd in by[(m, placement, o)]]
+        if not pairs:
+            continue
+        win = sum(a and not b for a, b in pairs)
+        loss = sum(b and not a for a, b in pairs)
+        p = binomtest(win, win + loss, 0.5).pvalue if win + loss else 1.0
+        rows.append([LABELS.get(m, m), placement, len(pairs), win, loss, f"{p:.3g}"])
+    return rows
 
 
 def _sr_cell(rs: list[dict]) -> str:
@@ -349,10 +443,13 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
                 for p in placements for o in objs}
     main_methods = [m for m in methods if m in BASE_METHODS + TABLE_I_EXTRA]
     abl_methods = [m for m in methods if m not in BASE_METHODS]
-    if abl_methods:  # with the lambda = 0 / 0.6 / 1 references
-        abl_methods = [m for m in ("assessor_nbv", "activepose", "entropy_nbv") if m in methods] + abl_methods
-    header = ["method", "placement"] + objs + ["trials", "avg SR [95% CI]", "#NBV"]
+    if abl_methods:  # with the references: the paper's agent, ours, and lambda = 0 / 1
+        abl_methods = [m for m in ("activepose_paper", "activepose", "assessor_nbv", "entropy_nbv")
+                       if m in methods] + abl_methods
+    header = ["method", "placement"] + objs + ["trials", "avg SR [95% CI]", "SR resolvable", "confident wrong %",
+                                               "#NBV", "lost moves"]
     rows, values, cis = [], {}, {}
+    oracle = _oracle_by(records)
     for p in placements:
         for m in main_methods:
             cells = [_sr_cell(list(by[(m, p, o)].values())) for o in objs]
@@ -363,7 +460,20 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
             values[(p, m)] = 100 * k / len(allr)
             lo, hi = wilson_interval(k, len(allr))
             cis[(p, m)] = (100 * lo, 100 * hi)
-            rows.append([LABELS[m], p] + cells + [len(allr), _sr_ci(allr), f"{np.mean([r['moves'] for r in allr]):.2f}"])
+            res = [r for r in allr if r.get("resolvable")]
+            rows.append([LABELS[m], p] + cells + [
+                len(allr), _sr_ci(allr), f"{_sr_cell(res)} (n={len(res)})" if p == "random" else "-",
+                f"{100 * np.mean([r.get('confident_wrong', False) for r in allr]):.1f}",
+                f"{np.mean([r['moves'] for r in allr]):.2f}", f"{np.mean([r.get('lost_moves', 0) for r in allr]):.2f}"])
+        for kind, label in (("within_G", "oracle: a resolving view within G"),
+                            ("resolvable", "oracle: resolvable anywhere reachable")):
+            cells, allv = [], []
+            for o in objs:
+                v = [bool(x[kind]) for (pp, oo, _), x in oracle.items() if pp == p and oo == o and x.get(kind) is not None]
+                allv += v
+                cells.append(f"{100 * np.mean(v):.1f}" if v else "-")
+            if allv:
+                rows.append([label, p] + cells + [len(allv), f"{100 * np.mean(allv):.1f}", "-", "-", "-", "-"])
     abl_rows = []
     for p in placements:
         ran = [m for m in abl_methods if any(by[(m, p, o)] for o in objs)]
@@ -383,13 +493,30 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         "- trials: seeds 0.. per (object, placement), the same seeds for every method (paired); finished trials "
         "per (placement, object): " + ", ".join(f"{p}/{o} {n_trials[(p, o)]}" for p in placements for o in objs),
         f"- assessor: {args.assessor}; D435 depth noise on; NBV budget L = 3; M = 12, tau = 0.5, lambda = 0.6",
+        "- placements: high_entropy = an ambiguous first view of a configuration some reachable view resolves; "
+        "hidden_feature = one no reachable view resolves (success: right up to the part's symmetry *and* "
+        "reported ambiguous); random = any stable pose (SR resolvable: on the trials some reachable view "
+        "resolves). Resolvable: activepose_envs.resolvability (twin rule against every near-symmetry, 64 "
+        "hemisphere views, IK).",
         f"- objects: {', '.join(objs)} (unseen CAD parts are not in the library: "
         f"{', '.join(o for o, l in zip(objects, objs) if o != l) or 'none'})", "",
-        "SR (%) = final pose within 5 mm and 5 deg of the truth (plain pose error). #NBV = executed NBV moves "
-        "per trial. 95% Wilson intervals on the average over all objects. PNG: estimation_sr.png.", "",
+        "SR (%) = final pose within 5 mm and 5 deg of the truth (plain pose error; hidden_feature: see above). "
+        "Confident wrong = wrong and not reported ambiguous. #NBV = executed NBV moves per trial; lost moves = "
+        "moves after which the real view gave no valid estimate. Oracle rows: share of trials with a resolving "
+        "view among G's candidates around the first view / anywhere reachable. 95% Wilson intervals on the "
+        "average over all objects. PNG: estimation_sr.png.", "",
         "## Table I: success rate per object and placement", "",
     ])
     text = ""  # the sections after Table I
+    st_rows = []
+    if "activepose" in methods:
+        for p in placements:
+            st_rows += sign_tests(by, p, objs, "activepose", [m for m in main_methods if m != "activepose"])
+    if st_rows:
+        text += ("\n## Paired sign tests: ActivePose (ours) against each method (trials only ours solves / only "
+                 "the other solves; two-sided binomial p)\n\n| against | placement | paired trials | ours only | "
+                 "other only | p |\n|---|---|---|---|---|---|\n")
+        text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in st_rows) + "\n"
     if abl_rows:
         text += ("\n## Table III: ablations (all objects pooled; per placement only the (object, seed) trials "
                  "that every row ran, so the rows are paired)\n\n")
@@ -420,7 +547,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--methods", default=",".join(BASE_METHODS))
     ap.add_argument("--ablations", action="store_true", help="add Table III's ablation methods")
-    ap.add_argument("--placements", default="random,high_entropy")
+    ap.add_argument("--placements", default=PLACEMENTS)
     ap.add_argument("--objects", default=DEFAULT_OBJECTS, help="library names, CAD paths, or 'unseen'")
     ap.add_argument("--trials", type=int, default=25)
     ap.add_argument("--seed", type=int, default=0)

@@ -7,7 +7,9 @@ camera starts at a view of it. Each step the agent sends
   arm's base frame as ``[x, y, z, r6d]``;
 * ``object_pose`` (9,): its current estimate of the object pose ``T_base_obj`` in the same
   base frame (active-perception convention: the env scores the prediction);
-* ``stop`` (0/1): 1 ends the episode and the estimate is scored.
+* ``stop`` (0/1): 1 ends the episode and the estimate is scored;
+* ``ambiguous`` (0/1, optional, default 0): with ``stop``, the agent reports that its
+  estimate is ambiguous (it could not resolve the part's symmetry).
 
 A move is IK-checked (:class:`~activepose_envs.kinematics.CameraIK`): a feasible target is
 executed by simulating the arm along a minimum-jerk joint trajectory; an infeasible one
@@ -17,7 +19,14 @@ ends the episode and scores the estimate sent with it. ``max_steps`` (default ``
 truncates an agent that keeps requesting infeasible moves.
 
 Reward: 1.0 at termination if the estimate is within 5 mm and 5 deg of the truth, else 0,
-minus ``move_cost`` per executed move. ``info["is_success"]`` carries the same judgement.
+minus ``move_cost`` per executed move. ``info["is_success"]`` carries the same judgement,
+except under ``placement="hidden_feature"`` (a configuration no reachable view resolves):
+there success is an estimate right *up to the part's symmetry* (its twin's symmetries, or the
+near-symmetries of a CAD file without a twin) that the agent reported ``ambiguous``; an
+estimate it did not report ambiguous and that is wrong counts in ``info["confident_wrong"]``.
+``info["resolvable"]`` says whether some reachable view resolves the configuration
+(:mod:`activepose_envs.resolvability`; judged by the ``high_entropy`` and ``hidden_feature``
+placements, and for any placement with ``report_resolvable=True``; else ``None``).
 ``info["privileged"]`` holds the true object pose: it is for evaluation only, an agent that
 reads it is cheating.
 """
@@ -82,6 +91,7 @@ class EstimationEnv(gym.Env):
         workcell_config: WorkcellConfig | None = None,
         ik_config: IKConfig | None = None,
         noise_config: D435NoiseConfig | None = None,
+        report_resolvable: bool = False,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -91,7 +101,9 @@ class EstimationEnv(gym.Env):
             object=object, placement=placement, nbv_budget=nbv_budget, render_mode=render_mode, noise=noise,
             image_size=image_size, units=units, move_cost=move_cost, max_steps=max_steps,
             workcell_config=workcell_config, ik_config=ik_config, noise_config=noise_config,
+            report_resolvable=report_resolvable,
         )
+        self.report_resolvable = bool(report_resolvable)
         self.part: Part = resolve_object(object, units=units)
         if isinstance(placement, str):
             self.placement_name = placement
@@ -121,6 +133,8 @@ class EstimationEnv(gym.Env):
         self._renderer: Renderer | None = None
         self._estimator = None
         self._placement_sample = None
+        self._rest_resolvability: dict[int, Any] = {}
+        self._resolvable: bool | None = None
 
         H, W = self.height, self.width
         self.observation_space = spaces.Dict(
@@ -139,6 +153,7 @@ class EstimationEnv(gym.Env):
                 "camera_pose": PoseVectorSpace(position_bound=2.0),
                 "object_pose": PoseVectorSpace(position_bound=2.0),
                 "stop": spaces.Discrete(2),
+                "ambiguous": spaces.Discrete(2),
             }
         )
         self._nbv_count = 0
@@ -204,8 +219,43 @@ class EstimationEnv(gym.Env):
             "nbv_budget": self.nbv_budget,
             "object_visible_px": int(self._obs["mask"].sum()) if self._obs is not None else 0,
             "placement": self.placement_name,
+            "resolvable": self._resolvable,
             "privileged": {"T_base_obj": self.T_base_obj_true(), "T_world_base": self.T_world_base.copy()},
         }
+
+    # ------------------------------------------------------------------ resolvability
+    def rest_resolvability(self, rest_index: int):
+        """Which viewing directions resolve the part in stable pose ``rest_index``
+        (:func:`activepose_envs.resolvability.rest_resolvability`, cached on disk)."""
+        from ..resolvability import rest_resolvability
+
+        if rest_index not in self._rest_resolvability:
+            self._rest_resolvability[rest_index] = rest_resolvability(
+                self.part, self.stable_poses.transforms[rest_index])
+        return self._rest_resolvability[rest_index]
+
+    def configuration_resolvable(self, T_world_obj: NDArray, rest_index: int) -> bool:
+        """Does the sensing arm reach a view that resolves the part resting at ``T_world_obj`` in
+        stable pose ``rest_index`` (IK from the home configuration, the part in place)?"""
+        from ..resolvability import ResolvabilityConfig, configuration_resolvable
+
+        rest = self.rest_resolvability(rest_index)
+        if not rest.any:
+            return False
+        q = self._q_home.copy()
+        a = self.workcell.ids.object_qpos
+        q[a: a + 3] = np.asarray(T_world_obj)[:3, 3]
+        wxyz = np.zeros(4)
+        mujoco.mju_mat2Quat(wxyz, np.asarray(T_world_obj, dtype=float)[:3, :3].ravel())
+        q[a + 3: a + 7] = wxyz
+
+        def reachable(T_world_cam: NDArray) -> bool:
+            return bool(self.ik.solve(self.T_base_world @ T_world_cam, q).feasible)
+
+        ok, _ = configuration_resolvable(rest, T_world_obj, self.stable_poses.transforms[rest_index],
+                                         self.part.mesh.bounds.mean(axis=0), ResolvabilityConfig().standoff,
+                                         reachable)
+        return ok
 
     def _settle_object(self, T_world_obj: NDArray) -> None:
         ids = self.workcell.ids
@@ -258,6 +308,8 @@ class EstimationEnv(gym.Env):
         for _ in range(50):
             mujoco.mj_resetDataKeyframe(self.model, self.data, self.workcell.ids.key_home)
             sample = self._placement(self, rng)
+            if getattr(self._placement, "require", None) is not None and sample.resolvable is None:
+                continue  # the placement found no position/yaw of the kind it promises: draw again
             self._settle_object(sample.T_world_obj)
             if self._place_camera(sample.view_direction, sample.standoff, rng, sample.exact_view):
                 self._placement_sample = sample
@@ -267,12 +319,16 @@ class EstimationEnv(gym.Env):
                 f"could not find a reachable first view of {self.part.name!r} after 50 placements; "
                 "check the workspace in WorkcellConfig"
             )
+        self._resolvable = self._placement_sample.resolvable
+        if self._resolvable is None and self.report_resolvable and self._placement_sample.rest_index is not None:
+            self._resolvable = self.configuration_resolvable(self._placement_sample.T_world_obj,
+                                                             self._placement_sample.rest_index)
         obs = self._observe()
         info = self._info()
         info["initial_view_entropy"] = self._placement_sample.expected_entropy
         return obs, info
 
-    def _validate_action(self, action: dict) -> tuple[NDArray | None, NDArray, bool]:
+    def _validate_action(self, action: dict) -> tuple[NDArray | None, NDArray, bool, bool]:
         if not isinstance(action, dict):
             raise ValueError(
                 "action must be a dict with keys 'camera_pose' (9,), 'object_pose' (9,) and 'stop' (0/1); "
@@ -285,6 +341,10 @@ class EstimationEnv(gym.Env):
         if stop_raw.size != 1 or not np.isfinite(stop_raw).all() or float(stop_raw) not in (0.0, 1.0):
             raise ValueError(f"action['stop'] must be 0 or 1, got {action['stop']!r}")
         stop = bool(int(stop_raw))
+        amb_raw = np.asarray(action.get("ambiguous", 0))
+        if amb_raw.size != 1 or not np.isfinite(amb_raw).all() or float(amb_raw) not in (0.0, 1.0):
+            raise ValueError(f"action['ambiguous'] must be 0 or 1 (or left out), got {action.get('ambiguous')!r}")
+        ambiguous = bool(int(amb_raw))
         try:
             T_est = vec9_to_pose(np.asarray(action["object_pose"], dtype=float).reshape(-1), strict=True)
         except ValueError as e:
@@ -295,15 +355,33 @@ class EstimationEnv(gym.Env):
                 T_cam = vec9_to_pose(np.asarray(action["camera_pose"], dtype=float).reshape(-1), strict=True)
             except ValueError as e:
                 raise ValueError(f"action['camera_pose'] ([x, y, z, r6d] in the sensing base frame): {e}") from None
-        return T_cam, T_est, stop
+        return T_cam, T_est, stop, ambiguous
 
-    def _score(self, T_est: NDArray) -> dict[str, Any]:
+    def symmetries(self) -> NDArray[np.float64]:
+        """The rotations (part frame, identity first) the part's pose is judged up to: its
+        twin's symmetries, or for a CAD file without a twin its near-symmetries
+        (:func:`activepose_envs.resolvability.part_symmetries`)."""
+        if self.part.twin is not None or self.placement_name != "hidden_feature":
+            return self.part.symmetry_transforms()
+        if not hasattr(self, "_near_symmetries"):
+            from ..resolvability import part_symmetries
+
+            self._near_symmetries = np.concatenate([np.eye(4)[None], part_symmetries(self.part)])
+        return self._near_symmetries
+
+    def _score(self, T_est: NDArray, ambiguous: bool = False) -> dict[str, Any]:
         T_true = self.T_base_obj_true()
         dt, dr = pose_error(T_est, T_true)
-        sdt, sdr = symmetric_pose_error(T_est, T_true, self.part.symmetry_transforms())
+        sdt, sdr = symmetric_pose_error(T_est, T_true, self.symmetries())
         ok = dt <= SUCCESS_TRANS_TOL and dr <= SUCCESS_ROT_TOL_DEG
+        sym_ok = sdt <= SUCCESS_TRANS_TOL and sdr <= SUCCESS_ROT_TOL_DEG
+        hidden = self.placement_name == "hidden_feature"
         return {
-            "is_success": bool(ok),
+            "is_success": bool(sym_ok and ambiguous) if hidden else bool(ok),
+            "pose_correct": bool(ok),
+            "pose_correct_up_to_symmetry": bool(sym_ok),
+            "reported_ambiguous": bool(ambiguous),
+            "confident_wrong": bool(not ambiguous and not ok),
             "pose_error": {"trans_mm": dt * 1e3, "rot_deg": dr,
                            "sym_trans_mm": sdt * 1e3, "sym_rot_deg": sdr},
         }
@@ -311,7 +389,7 @@ class EstimationEnv(gym.Env):
     def step(self, action: dict):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
-        T_cam, T_est, stop = self._validate_action(action)
+        T_cam, T_est, stop, ambiguous = self._validate_action(action)
         self._steps += 1
         reward = 0.0
         terminated = False
@@ -335,14 +413,14 @@ class EstimationEnv(gym.Env):
         info = self._info()
         info.update({"ik": _ik_info(ik_res), "moved": moved, "motion": motion, "stopped": stop})
         if terminated:
-            score = self._score(T_est)
+            score = self._score(T_est, ambiguous)
             info.update(score)
             reward += 1.0 if score["is_success"] else 0.0
         else:
             info["is_success"] = False
         truncated = (not terminated) and self._steps >= self.max_steps
         if truncated:
-            info.update(self._score(T_est))
+            info.update(self._score(T_est, ambiguous))
         return obs, reward, terminated, truncated, info
 
     def render(self):
@@ -379,9 +457,11 @@ class EstimationEnv(gym.Env):
             self._observe()
 
 
-def action_from_poses(T_base_cam: NDArray, T_base_obj: NDArray, stop: bool) -> dict[str, Any]:
+def action_from_poses(T_base_cam: NDArray, T_base_obj: NDArray, stop: bool, ambiguous: bool = False
+                      ) -> dict[str, Any]:
     """Build an ``Estimation-v0`` action from 4x4 poses."""
-    return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T_base_obj), "stop": int(stop)}
+    return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T_base_obj), "stop": int(stop),
+            "ambiguous": int(ambiguous)}
 
 
 __all__ = ["EstimationEnv", "action_from_poses"]

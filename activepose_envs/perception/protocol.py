@@ -25,6 +25,10 @@ Write a class with the two methods below; no base class is needed
   ``PoseHypotheses(poses, weights, scores, valid=True)``; an empty mask or depth must
   give ``PoseHypotheses.invalid(reason)`` rather than raise (``register`` itself returns
   a bare translation guess there);
+* ``score_poses(obs, poses)``: FoundationPose's ``ScorePredictor`` on the given poses
+  (``est.scorer.predict(...)`` over renders at ``poses @ inv(tf_to_centered)``); the scores must
+  be on the scale the weights' temperature uses, since a multi-view posterior sums them over
+  views;
 * ``track(previous_pose, obs)``: ``est.track_one(rgb, depth, K, iteration=2,
   pose_last=previous_pose @ inv(tf_to_centered))`` (centred-mesh poses again); valid
   when the mask still covers enough of the part and the refined pose's score does not
@@ -248,6 +252,14 @@ class PoseEstimator(Protocol):
 
     def track(self, previous_pose: np.ndarray, obs: Observation) -> TrackResult:
         """Refine ``previous_pose`` (T_cam_obj) against a new view and judge validity."""
+        ...
+
+    def score_poses(self, obs: Observation, poses: NDArray) -> NDArray[np.float64]:
+        """The estimator's score (higher is better, the scale its weights' temperature is
+        calibrated on) of each given pose ``T_cam_obj`` ``(P, 4, 4)`` on ``obs``; NaN for
+        every pose when the view gives no evidence (empty mask, no valid depth). Lets a
+        multi-view posterior (:mod:`policies.estimation.posterior`) weigh hypotheses from
+        other views on this one."""
         ...
 
 

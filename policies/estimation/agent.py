@@ -24,6 +24,28 @@ never stalls on a disagreement between the two models.
 
 Baselines (paper Sec. V) are the same loop with another selection rule
 (:mod:`~policies.estimation.baselines`).
+
+The default agent (``ActivePoseConfig()``) changes three things of Alg. 1, each switchable
+(``ActivePoseConfig.paper()`` turns all three off and is Alg. 1 exactly):
+
+* ``memory``: a :class:`~policies.estimation.posterior.PosePosterior` over the whole episode
+  (every real view's hypotheses join it, every hypothesis is scored on every real view); the
+  returned pose and the entropy the agent acts on are the posterior's, not the last view's;
+* ``posterior_nbv``: a candidate is scored by the *expected posterior entropy* after it
+  (imagined under each of the ``nbv_hypotheses`` heaviest hypotheses, every hypothesis scored
+  on each imagined view) fused with ``p_amb`` averaged the same way: ``S = lam * H~ + (1 - lam)
+  * p~``; a candidate from which the part would be hidden by the robot (ray cast in the agent's
+  own workcell model) or out of view under any of those hypotheses scores as unseen (1, 1);
+* ``posterior_stop``: stop when the posterior is confident (``H_post < stop_posterior_entropy``)
+  and the current view is judged unambiguous (``p_amb < tau``), or, once two or more views have
+  given evidence, when the posterior is sure alone (``H_post < stop_confident_entropy``): the
+  assessor judges one image, the posterior all of them.
+
+A move after which the real view gives no valid estimate (the part left the image or is
+hidden) is a *lost move*: the posterior keeps what it had, the view's direction is barred for
+the rest of the episode (``lost_view_deg``), the trace counts it (``EpisodeTrace.lost_moves``)
+and records why (``ViewRecord.lost_reason``: what the imagination predicted there and what the
+estimator said).
 """
 
 from __future__ import annotations
@@ -47,6 +69,7 @@ from activepose_envs.perception.protocol import Observation, PoseEstimator, Pose
 from activepose_envs.workcell import WorkcellConfig, compile_workcell
 
 from .imagination import ImaginationConfig, ImaginedView, RobotImagination
+from .posterior import PosePosterior, PosteriorConfig
 
 SELECTIONS = ("fusion", "random")
 
@@ -72,6 +95,17 @@ class ActivePoseConfig:
     ``stop_entropy``: ``None`` (the paper) stops when ``p_amb < tau``; a value ``h`` stops
     only when also the estimate's own entropy ``H < h`` (the two signals must agree that the
     view is unambiguous; 0.15 is the threshold the embedded assessor is trained on).
+
+    The default agent's changes (module docstring), all off in :meth:`paper`: ``memory``
+    (the episode posterior), ``posterior_nbv`` (candidates ranked by the expected posterior
+    entropy under the ``nbv_hypotheses`` heaviest hypotheses of weight >=
+    ``min_hypothesis_weight`` x the best), ``posterior_stop`` (stop when ``H_post <
+    stop_posterior_entropy`` and ``p_amb < tau``, or ``H_post < stop_confident_entropy`` with
+    evidence from two or more views; ``None`` disables the second clause), ``lost_view_deg``
+    (directions within this angle of a view that lost the part are not chosen again; 0: off),
+    ``max_occluded`` (a candidate whose part is more than this share hidden by the robot, ray
+    cast in the agent's model, counts as unseen; 1: no check), ``posterior``: the posterior's
+    settings.
     """
 
     K: int = 48
@@ -86,6 +120,15 @@ class ActivePoseConfig:
     imagine_hypotheses: int = 1
     min_hypothesis_weight: float = 0.1
     stop_entropy: float | None = None
+    memory: bool = True
+    posterior_nbv: bool = True
+    posterior_stop: bool = True
+    nbv_hypotheses: int = 3
+    stop_posterior_entropy: float = 0.15
+    stop_confident_entropy: float | None = 0.05
+    lost_view_deg: float = 15.0
+    max_occluded: float = 0.5
+    posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
 
@@ -98,6 +141,26 @@ class ActivePoseConfig:
             raise ValueError(f"need M >= 1 and L >= 0, got M={self.M}, L={self.L}")
         if self.K_u < 1 or self.K_a < 1 or self.K < self.K_u + self.K_a:
             raise ValueError(f"need K_u, K_a >= 1 and K >= K_u + K_a, got K={self.K}, K_u={self.K_u}, K_a={self.K_a}")
+        if self.nbv_hypotheses < 1:
+            raise ValueError(f"nbv_hypotheses must be >= 1, got {self.nbv_hypotheses}")
+        if not 0.0 <= self.max_occluded <= 1.0:
+            raise ValueError(f"max_occluded must be in [0, 1], got {self.max_occluded}")
+        if not 0.0 <= self.stop_posterior_entropy <= 1.0:
+            raise ValueError(f"stop_posterior_entropy must be in [0, 1], got {self.stop_posterior_entropy}")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "ActivePoseConfig":
+        """Alg. 1 exactly as the paper writes it: no memory across views (the last view's
+        estimate is returned), candidates imagined at the best estimate and ranked by that
+        imagined view's own entropy and ``p_amb``, stop on ``p_amb < tau``, no lost-view or
+        occlusion handling. ``overrides`` set other fields (e.g. ``lam``)."""
+        base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0)
+        base.update(overrides)
+        return cls(**base)
+
+    @property
+    def uses_posterior(self) -> bool:
+        return self.memory or self.posterior_nbv or self.posterior_stop
 
 
 @dataclass
@@ -126,6 +189,15 @@ class ViewRecord:
     chosen: int | None = None  # index into candidates of the view moved to
     n_sampled: int = 0  # G's sampled / feasible counts
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: this view's own estimate and entropy (with ``memory`` the record's pose and entropy are
+    #: the posterior's, which may differ)
+    view_T_base_obj: NDArray[np.float64] | None = None
+    view_entropy: float = float("nan")
+    #: the view followed a move and gave no valid estimate: why (else "")
+    lost_reason: str = ""
+    #: the posterior after this view (with ``memory``/``posterior_*``): hypotheses in the camera
+    #: frame, weights, entropy
+    posterior: PoseHypotheses | None = None
 
 
 @dataclass
@@ -136,12 +208,22 @@ class EpisodeTrace:
     final_pose: NDArray[np.float64] | None = None
     moves: int = 0  # executed NBV moves
     rejected_moves: int = 0  # moves the env's IK refused (replaced by the next candidate)
+    lost_moves: int = 0  # executed moves after which the real view gave no valid estimate
     info: dict[str, Any] = field(default_factory=dict)  # the env's last info
     seed: int | None = None
+    #: the agent stopped without resolving the part (reported to the env as ``ambiguous``)
+    ambiguous: bool = False
+    #: when ambiguous: the hypotheses it could not tell apart, ``(T_base_obj, weight)``
+    remaining: list = field(default_factory=list)
 
     @property
     def success(self) -> bool:
         return bool(self.info.get("is_success", False))
+
+    @property
+    def final_entropy(self) -> float:
+        """The entropy the agent stopped with (the posterior's with ``memory``)."""
+        return self.views[-1].entropy if self.views else 1.0
 
 
 def _fusion(lam: float, H: NDArray, p: NDArray) -> NDArray:
@@ -197,6 +279,12 @@ class NBVAgent:
         self.trace = EpisodeTrace()
         self._pending: list[int] = []  # remaining candidates, best first, for a refused move
         self._last_valid: NDArray | None = None
+        diameter = float(np.linalg.norm(self.part.mesh.extents))
+        self.posterior = PosePosterior(self.estimator, diameter, config.posterior) if config.uses_posterior else None
+        self._lost_dirs: list[NDArray] = []  # base-frame directions (part -> camera) that lost the part
+        self._visibility = None  # VisibilityModel in the agent's workcell (built on first use)
+        self._vis_data = self.workcell.make_data()
+        mujoco.mj_resetDataKeyframe(self.workcell.model, self._vis_data, self.workcell.ids.key_home)
 
     # ------------------------------------------------------------------ episode
     def reset(self, obs: dict | None = None, info: dict | None = None, *, seed: int | None = None) -> None:
@@ -206,6 +294,9 @@ class NBVAgent:
         self.trace = EpisodeTrace(seed=seed)
         self._pending = []
         self._last_valid = None
+        self._lost_dirs = []
+        if self.posterior is not None:
+            self.posterior.reset()
 
     def run(self, env, seed: int | None = None, options: dict | None = None) -> EpisodeTrace:
         """Reset ``env`` (Estimation-v0 or anything with its interface) and run one episode."""
@@ -258,11 +349,26 @@ class NBVAgent:
     def _stop(self, T_base_obj: NDArray | None) -> dict[str, Any]:
         T = T_base_obj if T_base_obj is not None else (self._last_valid if self._last_valid is not None else np.eye(4))
         self.trace.final_pose = T
-        return {"camera_pose": pose_to_vec9(np.eye(4)), "object_pose": pose_to_vec9(T), "stop": 1}
+        last = self.trace.views[-1] if self.trace.views else None
+        # Ambiguous: the agent stopped without its unambiguity rule holding (budget spent, no
+        # candidates, no estimate); the hypotheses it could not tell apart go with it.
+        self.trace.ambiguous = last is None or last.decision != "stop:unambiguous"
+        if last is not None and last.decision == "stop:fixed_view":  # no assessor: the estimate's own entropy
+            self.trace.ambiguous = not last.entropy < self.config.stop_posterior_entropy
+        if self.trace.ambiguous and self.posterior is not None and self.posterior.valid:
+            idx, w = self.posterior.top(self.config.posterior.max_hypotheses, self.config.min_hypothesis_weight)
+            self.trace.remaining = [(self.posterior.poses[i].copy(), float(wi)) for i, wi in zip(idx, w)]
+        elif self.trace.ambiguous and last is not None and last.hypotheses is not None and last.hypotheses.valid:
+            hw = np.asarray(last.hypotheses.weights)
+            keep = np.flatnonzero(hw >= self.config.min_hypothesis_weight * hw.max())
+            self.trace.remaining = [(last.T_base_cam @ last.hypotheses.poses[i], float(hw[i] / hw[keep].sum()))
+                                    for i in keep]
+        return {"camera_pose": pose_to_vec9(np.eye(4)), "object_pose": pose_to_vec9(T), "stop": 1,
+                "ambiguous": int(self.trace.ambiguous)}
 
     def _move(self, T_base_cam: NDArray, T_base_obj: NDArray | None) -> dict[str, Any]:
         T = T_base_obj if T_base_obj is not None else np.eye(4)
-        return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T), "stop": 0}
+        return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T), "stop": 0, "ambiguous": 0}
 
     def estimate_view(self, obs: dict) -> tuple[PoseHypotheses, NDArray | None, float, float]:
         """(hypotheses, T_base_obj or None, H, p_amb) of a real observation."""
@@ -284,20 +390,35 @@ class NBVAgent:
         o = Observation.from_env(obs)
         timings: dict[str, float] = {}
         hyp, T_obj, H, p = self._estimate(o, T_base_cam, timings)
-        rec = ViewRecord(T_base_cam, T_obj, H, p, "move", hypotheses=hyp, timings_ms=timings)
+        rec = ViewRecord(T_base_cam, T_obj, H, p, "move", hypotheses=hyp, timings_ms=timings,
+                         view_T_base_obj=T_obj, view_entropy=H)
+        cfg = self.config
+        after_move = bool(self.trace.views) and self.trace.views[-1].decision == "move"
+        if T_obj is None and after_move:
+            self._note_lost(rec, hyp)
         if T_obj is not None:
             self._last_valid = T_obj
-        budget_left = min(int(np.asarray(obs.get("nbv_remaining", self.config.L))), self.max_moves - self.trace.moves)
-        if T_obj is None and self._last_valid is None:
+        if self.posterior is not None:
+            t0 = time.perf_counter()
+            if not cfg.memory:
+                self.posterior.reset()
+            self.posterior.add_view(o, T_base_cam, hyp if hyp.valid else None)
+            rec.timings_ms["posterior"] = (time.perf_counter() - t0) * 1e3
+            rec.posterior = self.posterior.hypotheses_in(T_base_cam)
+            if cfg.memory and self.posterior.valid:
+                rec.T_base_obj = self.posterior.best
+                rec.entropy = self.posterior.entropy
+                self._last_valid = rec.T_base_obj
+        budget_left = min(int(np.asarray(obs.get("nbv_remaining", cfg.L))), self.max_moves - self.trace.moves)
+        if rec.T_base_obj is None and self._last_valid is None:
             rec.decision = "stop:no_estimate"
-        elif T_obj is not None and p < self.config.tau and (self.config.stop_entropy is None
-                                                             or H < self.config.stop_entropy):
+        elif self._unambiguous(rec, T_obj is not None):
             rec.decision = "stop:unambiguous"
         elif budget_left <= 0:
             rec.decision = "stop:budget"
         if rec.decision != "move":
             return rec
-        T_plan = T_obj if T_obj is not None else self._last_valid
+        T_plan = rec.T_base_obj if rec.T_base_obj is not None else self._last_valid
         t0 = time.perf_counter()
         cset = self.generator.generate(T_base_cam, (T_plan @ self._centre)[:3], self._agent_qpos(obs, T_plan), self.rng)
         rec.timings_ms["candidates"] = (time.perf_counter() - t0) * 1e3
@@ -313,13 +434,128 @@ class NBVAgent:
             self._pending = [i for i in self.rng.permutation(len(poses)) if i != j]
             return rec
         t1 = time.perf_counter()
-        rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), o.intrinsics,
-                                               rec.timings_ms)
+        if cfg.posterior_nbv and self.posterior is not None and self.posterior.valid:
+            rec.candidates = self.score_candidates_posterior(cset.candidates, o.intrinsics, obs, rec.timings_ms)
+        else:
+            rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), o.intrinsics,
+                                                   rec.timings_ms)
         rec.timings_ms["nbv_evaluation"] = (time.perf_counter() - t1) * 1e3
         order = np.argsort([c.score for c in rec.candidates], kind="stable")
         rec.chosen = int(order[0])
         self._pending = [int(i) for i in order[1:]]
         return rec
+
+    def _unambiguous(self, rec: ViewRecord, view_valid: bool) -> bool:
+        """The stop rule (Alg. 1's ``p_amb < tau``; with ``posterior_stop`` the posterior's, see
+        the module docstring)."""
+        cfg = self.config
+        if not cfg.posterior_stop or self.posterior is None:
+            return view_valid and rec.p_amb < cfg.tau and (cfg.stop_entropy is None or rec.entropy < cfg.stop_entropy)
+        if not self.posterior.valid:
+            return False
+        H_post = self.posterior.entropy
+        if view_valid and rec.p_amb < cfg.tau and H_post < cfg.stop_posterior_entropy and (
+                cfg.stop_entropy is None or rec.view_entropy < cfg.stop_entropy):
+            return True
+        n_evidence = len(self.posterior.views) - self.posterior.n_lost
+        return (cfg.memory and cfg.stop_confident_entropy is not None and n_evidence >= 2
+                and H_post < cfg.stop_confident_entropy)
+
+    def _note_lost(self, rec: ViewRecord, hyp: PoseHypotheses) -> None:
+        """The move before this view lost the part: count it, bar its direction, say why."""
+        self.trace.lost_moves += 1
+        prev = self.trace.views[-1]
+        chosen = prev.candidates[prev.chosen] if prev.chosen is not None and prev.candidates else None
+        said = "the imagined view said visible" if chosen is None or chosen.visible else \
+            "the imagined view already said hidden"
+        rec.lost_reason = f"no valid estimate ({hyp.reason or 'invalid'}); {said}"
+        if self.config.lost_view_deg > 0 and prev.T_base_obj is not None:
+            d = rec.T_base_cam[:3, 3] - (prev.T_base_obj @ self._centre)[:3]
+            self._lost_dirs.append(d / max(np.linalg.norm(d), 1e-9))
+
+    def _barred(self, T_base_cam: NDArray, T_base_obj: NDArray) -> bool:
+        """Is this view's direction within ``lost_view_deg`` of one that lost the part?"""
+        if not self._lost_dirs or self.config.lost_view_deg <= 0:
+            return False
+        d = T_base_cam[:3, 3] - (T_base_obj @ self._centre)[:3]
+        d = d / max(np.linalg.norm(d), 1e-9)
+        c = np.cos(np.radians(self.config.lost_view_deg))
+        return any(float(np.dot(d, e)) > c for e in self._lost_dirs)
+
+    def occluded_fraction(self, q_sensing: NDArray, T_base_obj: NDArray, T_base_cam: NDArray,
+                          intrinsics: CameraIntrinsics) -> float:
+        """Share of the part's camera-facing surface the robot hides from ``T_base_cam`` with the
+        sensing arm at ``q_sensing`` and the part at ``T_base_obj`` (ray cast in the agent's own
+        workcell model, :class:`~activepose_envs.visibility.VisibilityModel`)."""
+        from activepose_envs.visibility import VisibilityModel
+
+        wc = self.workcell
+        if self._visibility is None:
+            self._visibility = VisibilityModel(wc.model, self.part.mesh, wc.ids.object_body)
+        d = self._vis_data
+        d.qpos[wc.ids.sensing_qpos] = q_sensing
+        T_world_obj = self.T_world_base @ T_base_obj
+        a = wc.ids.object_qpos
+        d.qpos[a: a + 3] = T_world_obj[:3, 3]
+        d.qpos[a + 3: a + 7] = matrix_to_quat_wxyz(T_world_obj[:3, :3])
+        mujoco.mj_kinematics(wc.model, d)
+        vis = self._visibility.compute(d, self.T_world_base @ T_base_cam, intrinsics)
+        if vis.n_front == 0:
+            return 1.0
+        return float(sum(vis.blocked_by.values()) / vis.n_front)
+
+    def score_candidates_posterior(self, candidates: Sequence, intrinsics: CameraIntrinsics, obs: dict,
+                                   timings_ms: dict[str, float] | None = None) -> list[CandidateScore]:
+        """Score candidates under the posterior (module docstring): ``H~`` the expected posterior
+        entropy over the heaviest hypotheses, ``p~`` their imagined crops' ``p_amb`` averaged with
+        the same weights, ``S = lam * H~ + (1 - lam) * p~``. A candidate whose direction lost
+        the part before, or from which the robot would hide the part (``max_occluded``) or the
+        part would leave the image under any of those hypotheses, scores ``H = p = 1``."""
+        cfg = self.config
+        post = self.posterior
+        im = self.imagination(intrinsics)
+        T_best = post.best
+        t0 = time.perf_counter()
+        preds, occl = [], []
+        for c in candidates:
+            barred = self._barred(c.T_base_cam, T_best)
+            occ = 0.0
+            if cfg.max_occluded < 1.0 and not barred:
+                occ = self.occluded_fraction(c.q, T_best, c.T_base_cam, intrinsics)
+            occl.append(occ)
+            if barred or occ > cfg.max_occluded:
+                preds.append(None)
+                continue
+            preds.append(post.predict(im, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight))
+        t1 = time.perf_counter()
+        crops, owners = [], []
+        for j, pr in enumerate(preds):
+            if pr is None or not pr.visible.all():
+                continue
+            for n, v in enumerate(pr.views):
+                crops.append(v.crop)
+                owners.append((j, n))
+        p_by = {}
+        if crops and cfg.lam < 1:
+            pa = np.asarray(self.assessor.assess(np.stack(crops)), dtype=float)
+            for (j, n), val in zip(owners, pa):
+                p_by[(j, n)] = float(val)
+        t2 = time.perf_counter()
+        out = []
+        for j, (c, pr) in enumerate(zip(candidates, preds)):
+            ok = pr is not None and bool(pr.visible.all())
+            if not ok:
+                Hj, pj = 1.0, 1.0
+            else:
+                Hj = pr.entropy
+                pj = float(np.dot(pr.truth_weights, [p_by.get((j, n), 0.0) for n in range(len(pr.views))])) \
+                    if cfg.lam < 1 else 0.0
+            crop = pr.views[0].crop if pr is not None and pr.views and pr.views[0].visible else None
+            out.append(CandidateScore(np.asarray(c.T_base_cam), float(Hj), float(pj),
+                                      float(_fusion(cfg.lam, np.array(Hj), np.array(pj))), ok, crop))
+        if timings_ms is not None:
+            timings_ms.update({"posterior_predict": (t1 - t0) * 1e3, "imagined_assess": (t2 - t1) * 1e3})
+        return out
 
     def _imagined_poses(self, rec: ViewRecord, T_plan: NDArray) -> list[tuple[NDArray, float]]:
         """The object poses (base frame) to imagine candidates under, with their weights."""
@@ -413,6 +649,7 @@ class NBVAgent:
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
+        self._visibility = None
 
 
 def _same_view(T_a: NDArray, T_b: NDArray, trans_m: float = 1e-3, rot_deg: float = 0.5) -> bool:

@@ -9,7 +9,13 @@
 
 Every NBV variant starts a move only when the current view is judged ambiguous
 (``p_amb >= tau``, Alg. 1's trigger), so the methods differ in *where* they look, not in
-*whether*.
+*whether*. The baselines run the paper's loop (``ActivePoseConfig.paper()``: no memory across
+views, no posterior look-ahead) unless given another config.
+
+``make_agent`` names: ``activepose`` (the default agent: episode posterior, posterior NBV,
+posterior stop), ``activepose_paper`` (Alg. 1 exactly), the ablations ``activepose_memory``,
+``activepose_posterior_nbv``, ``activepose_posterior_stop`` (Alg. 1 plus that one change),
+``activepose_stopH`` (Alg. 1 stopping only when also H < 0.15) and ``activepose_lam<x>``.
 """
 
 from __future__ import annotations
@@ -32,8 +38,9 @@ class FixedViewAgent(NBVAgent):
 
     name = "fixed_view"
 
-    def __init__(self, part, estimator: PoseEstimator | None = None, config: ActivePoseConfig = ActivePoseConfig(),
+    def __init__(self, part, estimator: PoseEstimator | None = None, config: ActivePoseConfig | None = None,
                  **kwargs: Any):
+        config = config or ActivePoseConfig.paper()
         super().__init__(part, assessor=_NoAssessor(), estimator=estimator, config=config, max_moves=0, **kwargs)
 
     def _evaluate_current(self, obs: dict) -> ViewRecord:
@@ -56,8 +63,9 @@ class RandomNBVAgent(NBVAgent):
 
     name = "random_nbv"
 
-    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
-        super().__init__(part, assessor, estimator, config, selection="random", max_moves=1, **kw)
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig | None = None, **kw: Any):
+        super().__init__(part, assessor, estimator, config or ActivePoseConfig.paper(), selection="random",
+                         max_moves=1, **kw)
 
 
 class EntropyNBVAgent(NBVAgent):
@@ -65,8 +73,9 @@ class EntropyNBVAgent(NBVAgent):
 
     name = "entropy_nbv"
 
-    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
-        super().__init__(part, assessor, estimator, dataclasses.replace(config, lam=1.0), **kw)
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig | None = None, **kw: Any):
+        super().__init__(part, assessor, estimator, dataclasses.replace(config or ActivePoseConfig.paper(), lam=1.0),
+                         **kw)
 
 
 class AssessorNBVAgent(NBVAgent):
@@ -74,8 +83,9 @@ class AssessorNBVAgent(NBVAgent):
 
     name = "assessor_nbv"
 
-    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(), **kw: Any):
-        super().__init__(part, assessor, estimator, dataclasses.replace(config, lam=0.0), **kw)
+    def __init__(self, part, assessor=None, estimator=None, config: ActivePoseConfig | None = None, **kw: Any):
+        super().__init__(part, assessor, estimator, dataclasses.replace(config or ActivePoseConfig.paper(), lam=0.0),
+                         **kw)
 
 
 #: Method name -> agent class (the benchmark's ``--methods`` names).
@@ -95,22 +105,37 @@ EMBEDDED_ASSESSOR_VARIANTS: dict[str, dict[str, Any]] = {
     "activepose_cnn": {"cnn": PolarCNNConfig()}}
 
 
-def make_agent(method: str, part, assessor=None, estimator=None, config: ActivePoseConfig = ActivePoseConfig(),
+#: ActivePose variants: method -> the config built from the default / paper config.
+ACTIVEPOSE_VARIANTS: dict[str, Any] = {
+    "activepose": lambda c: c or ActivePoseConfig(),
+    "activepose_paper": lambda c: ActivePoseConfig.paper() if c is None else dataclasses.replace(
+        c, memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0),
+    "activepose_memory": lambda c: ActivePoseConfig.paper(memory=True),
+    "activepose_posterior_nbv": lambda c: ActivePoseConfig.paper(posterior_nbv=True, lost_view_deg=15.0,
+                                                                 max_occluded=0.5),
+    "activepose_posterior_stop": lambda c: ActivePoseConfig.paper(posterior_stop=True),
+    "activepose_stopH": lambda c: dataclasses.replace(c or ActivePoseConfig.paper(), stop_entropy=0.15),
+}
+
+
+def make_agent(method: str, part, assessor=None, estimator=None, config: ActivePoseConfig | None = None,
                **kwargs: Any) -> NBVAgent:
-    """An agent by method name; ``"activepose_lam0.3"`` etc. give ActivePose with another lambda,
-    ``"activepose_stopH"`` ActivePose that stops only when also the estimate's entropy H < 0.15."""
-    if method == "activepose_stopH":
-        return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config, stop_entropy=0.15), **kwargs)
+    """An agent by method name (module docstring); ``config`` replaces the method's default
+    config (the paper's for the baselines, ``ActivePoseConfig()`` for ``activepose``)."""
+    if method in ACTIVEPOSE_VARIANTS:
+        return ActivePoseAgent(part, assessor, estimator, ACTIVEPOSE_VARIANTS[method](config), **kwargs)
     if method.startswith("activepose_lam"):
         lam = float(method[len("activepose_lam"):])
-        return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config, lam=lam), **kwargs)
+        return ActivePoseAgent(part, assessor, estimator, dataclasses.replace(config or ActivePoseConfig(), lam=lam),
+                               **kwargs)
     if method not in AGENTS:
-        raise ValueError(f"unknown method {method!r}; choose one of {sorted(AGENTS)} or 'activepose_lam<x>'")
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(set(AGENTS) | set(ACTIVEPOSE_VARIANTS))} "
+                         "or 'activepose_lam<x>'")
     cls = AGENTS[method]
     if cls is FixedViewAgent:
         return cls(part, estimator=estimator, config=config, **kwargs)
     return cls(part, assessor, estimator, config, **kwargs)
 
 
-__all__ = ["AGENTS", "EMBEDDED_ASSESSOR_VARIANTS", "AssessorNBVAgent", "EntropyNBVAgent", "EpisodeTrace", "FixedViewAgent", "RandomNBVAgent",
+__all__ = ["ACTIVEPOSE_VARIANTS", "AGENTS", "EMBEDDED_ASSESSOR_VARIANTS", "AssessorNBVAgent", "EntropyNBVAgent", "EpisodeTrace", "FixedViewAgent", "RandomNBVAgent",
            "make_agent"]

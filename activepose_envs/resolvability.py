@@ -1,0 +1,277 @@
+"""Can any view resolve a part's pose? Resolvability of a resting configuration, by geometry.
+
+A configuration (part, resting pose, position and yaw on the table) is **resolvable** when
+some reachable view of it tells the true pose from every near-symmetric alternative: for
+each near-symmetry ``S`` of the part (a rigid motion, part frame, that maps the part almost
+onto itself), the depth images of the part at ``T`` and at ``T @ S`` seen from that view
+differ by more than the sensor noise on enough pixels (the *twin rule* of
+:mod:`~activepose_envs.perception.views`, applied to every symmetric alternative at once).
+A part resting on the face its only feature opens on (a face-down flange or bolt plate) has
+no such view at all: no camera above the table can resolve it.
+
+* Near-symmetries: for a library part the symmetries of its twin
+  (``Part.symmetry_transforms``, a continuous axis sampled every ``continuous_step_deg``); for
+  a user's CAD file without a twin, :func:`near_symmetries` finds them from the mesh alone
+  (every start rotation of a grid refined by point-to-point ICP; those whose surface lands
+  within ``near_symmetry_tol`` diameters of itself, merged).
+* The view set: ``n_directions`` directions spread evenly (Fibonacci) over the hemisphere
+  above ``min_elevation_deg`` at ``standoff``, rendered noise-free on the table
+  (:class:`~activepose_envs.object_scene.ObjectScene`); a pixel counts when the depths differ by
+  more than ``max(depth_tol_m, tol_sigmas * sigma_z(z))`` (the D435 axial noise at that
+  depth), a view resolves ``S`` when at least ``max(min_pixels, min_fraction * mask)`` pixels
+  count.
+* Per resting pose, which directions resolve (:class:`RestResolvability`) is yaw- and
+  position-invariant in the resting frame and cached on disk
+  (``$ACTIVEPOSE_CACHE_DIR/resolvability/``); whether a configuration is resolvable then only
+  asks whether the sensing arm reaches one of those directions there (a reachability
+  callback, e.g. the env's IK).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pathlib
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from .camera import D435_COLOR_640x480, CameraIntrinsics
+from .depth_noise import depth_rms_error_m
+from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
+from .objects import Part
+from .objects.collision import cache_dir
+
+
+@dataclass(frozen=True)
+class ResolvabilityConfig:
+    """See the module docstring. ``near_symmetry_tol``: mean surface distance (in diameters) of
+    a near-symmetry of a CAD file without a twin; ``near_symmetry_min_deg``: smaller rotations
+    count as the identity."""
+
+    n_directions: int = 64
+    min_elevation_deg: float = 20.0
+    standoff: float = 0.40
+    depth_tol_m: float = 0.002
+    tol_sigmas: float = 3.0
+    min_pixels: int = 30
+    min_fraction: float = 0.005
+    continuous_step_deg: float = 30.0
+    near_symmetry_tol: float = 0.006
+    near_symmetry_min_deg: float = 10.0
+
+
+def hemisphere_directions(n: int, min_elevation_deg: float) -> NDArray[np.float64]:
+    """``n`` unit vectors spread evenly (Fibonacci lattice, area-uniform) over the cap above
+    ``min_elevation_deg`` (z up)."""
+    z0 = np.sin(np.radians(min_elevation_deg))
+    k = np.arange(n) + 0.5
+    z = 1.0 - k / n * (1.0 - z0)
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    r = np.sqrt(np.maximum(0.0, 1.0 - z ** 2))
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def _rotation_angle_deg(R: NDArray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _icp_point_to_point(pts: NDArray, ref: NDArray, tree: cKDTree, R: NDArray, t: NDArray, iters: int
+                        ) -> tuple[NDArray, NDArray, float]:
+    for _ in range(iters):
+        _, idx = tree.query(pts @ R.T + t)
+        tgt = ref[idx]
+        mu_p, mu_q = pts.mean(0), tgt.mean(0)
+        U, _, Vt = np.linalg.svd((pts - mu_p).T @ (tgt - mu_q))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        t = mu_q - R @ mu_p
+    d, _ = tree.query(pts @ R.T + t)
+    return R, t, float(d.mean())
+
+
+def near_symmetries(mesh: trimesh.Trimesh, tol: float = 0.006, min_deg: float = 10.0, n_points: int = 600,
+                    iters: int = 12) -> NDArray[np.float64]:
+    """Rigid motions ``(S, 4, 4)`` (part frame) that map ``mesh`` almost onto itself, identity
+    excluded: each rotation of a ~30-degree grid over SO(3) (about the centre of mass) is refined
+    by point-to-point ICP against the surface; it is kept when the mean surface distance is
+    within ``tol`` diameters of the identity's (the sampling floor) and it turns by at least ``min_deg`` degrees; duplicates merged, and
+    the set closed under composition (a product of two near-symmetries that passes the same
+    test is one too), so a start the grid missed is still found."""
+    from .perception.hypotheses import viewpoint_rotations
+
+    diam = float(np.linalg.norm(mesh.extents))
+    ref, _ = trimesh.sample.sample_surface(mesh, 4000, seed=1)
+    pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=2)
+    tree = cKDTree(ref)
+    c = np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, dtype=float)
+    out: list[NDArray] = []
+    # the sampling floor: the identity's own residual (finite samples never match exactly)
+    _, _, floor = _icp_point_to_point(pts, ref, tree, np.eye(3), np.zeros(3), 0)
+
+    def known(S: NDArray) -> bool:
+        return any(_rotation_angle_deg(S[:3, :3] @ P[:3, :3].T) < min_deg
+                   and np.linalg.norm(S[:3, 3] - P[:3, 3]) < 0.05 * diam for P in out)
+
+    def accept(R: NDArray, t: NDArray, n_iter: int) -> bool:
+        R, t, err = _icp_point_to_point(pts, ref, tree, R, t, n_iter)
+        S = make_pose(R, t)
+        if err > floor + tol * diam or _rotation_angle_deg(R) < min_deg or known(S):
+            return False
+        out.append(S)
+        return True
+
+    for R0 in viewpoint_rotations(1, 12):
+        accept(R0.copy(), c - R0 @ c, iters)
+    grown = True
+    while grown and len(out) < 96:
+        grown = False
+        for A in list(out):
+            for B in list(out):
+                P = A @ B
+                if accept(P[:3, :3].copy(), P[:3, 3].copy(), 3):
+                    grown = True
+    return np.stack(out) if out else np.zeros((0, 4, 4))
+
+
+def part_symmetries(part: Part, config: ResolvabilityConfig = ResolvabilityConfig()) -> NDArray[np.float64]:
+    """The near-symmetries a view must tell apart (identity excluded): the twin's symmetries for a
+    library part, :func:`near_symmetries` of the mesh for a CAD file without a twin (cached on
+    disk by mesh and tolerances)."""
+    if part.twin is not None:
+        S = np.asarray(part.symmetry.transforms(config.continuous_step_deg), dtype=float)
+        keep = [T for T in S if _rotation_angle_deg(T[:3, :3]) > 1e-3]
+        return np.stack(keep) if keep else np.zeros((0, 4, 4))
+    key = hashlib.sha1(f"{config.near_symmetry_tol}-{config.near_symmetry_min_deg}-v1".encode()).hexdigest()[:12]
+    path = cache_dir() / "resolvability" / f"{part.content_hash[:16]}-symmetries-{key}.npy"
+    if path.is_file():
+        try:
+            return np.load(path)
+        except (OSError, ValueError):
+            path.unlink(missing_ok=True)  # a damaged entry is rebuilt
+    S = near_symmetries(part.mesh, config.near_symmetry_tol, config.near_symmetry_min_deg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+    np.save(tmp, S)
+    os.replace(tmp, path)
+    return S
+
+
+@dataclass
+class RestResolvability:
+    """Which directions resolve one resting pose (resting frame: world axes, yaw 0, the part's
+    centre above the origin).
+
+    Attributes:
+        directions: ``(D, 3)`` unit vectors from the part's centre to the camera.
+        resolves: ``(D,)`` the view from that direction tells every near-symmetry apart.
+        min_pixels: ``(D,)`` the fewest differing pixels over the near-symmetries there.
+        n_symmetries: how many near-symmetries were tested (0: every view resolves).
+    """
+
+    directions: NDArray[np.float64]
+    resolves: NDArray[np.bool_]
+    min_pixels: NDArray[np.int64]
+    n_symmetries: int
+
+    @property
+    def any(self) -> bool:
+        return bool(self.resolves.any())
+
+    @property
+    def share(self) -> float:
+        return float(self.resolves.mean()) if len(self.resolves) else 0.0
+
+
+def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: NDArray, intrinsics: CameraIntrinsics,
+                  config: ResolvabilityConfig = ResolvabilityConfig()) -> tuple[bool, int]:
+    """Does one view (the part at ``T_cam_obj`` on the table ``T_cam_table``, rendered noise-free by
+    ``scene``, an :class:`~activepose_envs.object_scene.ObjectScene` of the part) tell every
+    near-symmetry apart? Returns ``(resolves, fewest differing pixels over the symmetries)``; stops
+    at the first symmetry it cannot tell apart."""
+    f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
+    z0 = f0.depth
+    coeff = float(depth_rms_error_m(1.0))
+    need = max(config.min_pixels, config.min_fraction * max(int(m0.sum()), 1))
+    worst = np.iinfo(np.int64).max
+    for Sk in symmetries:
+        f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
+        z = np.maximum(z0, f1.depth)
+        tol = np.maximum(config.depth_tol_m, config.tol_sigmas * coeff * z ** 2)
+        n = int(((np.abs(z0 - f1.depth) > tol) & (m0 | m1)).sum())
+        worst = min(worst, n)
+        if n < need:
+            return False, worst
+    return True, worst
+
+
+def _cache_path(part: Part, T_rest: NDArray, config: ResolvabilityConfig) -> pathlib.Path:
+    key = hashlib.sha1(json.dumps(asdict(config), sort_keys=True).encode() + np.round(T_rest, 6).tobytes())
+    return cache_dir() / "resolvability" / f"{part.content_hash[:16]}-{key.hexdigest()[:16]}.npz"
+
+
+def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig = ResolvabilityConfig(),
+                       symmetries: NDArray | None = None, intrinsics: CameraIntrinsics = D435_COLOR_640x480
+                       ) -> RestResolvability:
+    """Which directions resolve ``part`` resting as ``T_rest`` (world <- part, lowest point on
+    z = 0); cached on disk by part, resting pose and config."""
+    path = _cache_path(part, T_rest, config)
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return RestResolvability(z["directions"], z["resolves"].astype(bool), z["min_pixels"],
+                                         int(z["n_symmetries"]))
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)  # a damaged entry is rebuilt
+    from .object_scene import ObjectScene, ObjectSceneConfig
+
+    S = part_symmetries(part, config) if symmetries is None else np.asarray(symmetries, dtype=float)
+    dirs = hemisphere_directions(config.n_directions, config.min_elevation_deg)
+    resolves = np.ones(len(dirs), dtype=bool)
+    min_px = np.full(len(dirs), np.iinfo(np.int64).max, dtype=np.int64)
+    T_rest = np.asarray(T_rest, dtype=float)
+    centre = T_rest[:3, :3] @ part.mesh.bounds.mean(axis=0) + T_rest[:3, 3]
+    if len(S):
+        scene = ObjectScene(part.mesh, ObjectSceneConfig(max_size=(intrinsics.width, intrinsics.height)))
+        try:
+            for k, d in enumerate(dirs):
+                T_cam_world = invert(look_at(centre + config.standoff * d, centre))
+                resolves[k], min_px[k] = view_resolves(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics, config)
+        finally:
+            scene.close()
+    out = RestResolvability(dirs, resolves, min_px, len(S))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, directions=out.directions, resolves=out.resolves, min_pixels=out.min_pixels,
+             n_symmetries=out.n_symmetries)
+    os.replace(tmp, path)
+    return out
+
+
+def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_rest: NDArray, centre_obj: NDArray,
+                             standoff: float, reachable: Callable[[NDArray], bool], max_checks: int = 64
+                             ) -> tuple[bool, int]:
+    """Is a configuration resolvable: does ``reachable(T_world_cam)`` accept a view from one of
+    ``rest``'s resolving directions, turned by the configuration's yaw (``T_world_obj`` against
+    its resting pose ``T_rest``)? Returns ``(resolvable, reachable resolving directions found)``
+    after at most ``max_checks`` reachability checks (stops at the first)."""
+    if not rest.any:
+        return False, 0
+    R_yaw = np.asarray(T_world_obj, dtype=float)[:3, :3] @ np.asarray(T_rest, dtype=float)[:3, :3].T
+    c = np.asarray(T_world_obj, dtype=float)[:3, :3] @ centre_obj + np.asarray(T_world_obj, dtype=float)[:3, 3]
+    order = np.flatnonzero(rest.resolves)
+    for n, k in enumerate(order[:max_checks]):
+        d = R_yaw @ rest.directions[k]
+        if reachable(look_at(c + standoff * d, c)):
+            return True, n + 1
+    return False, 0
+
+
+__all__ = ["ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
+           "near_symmetries", "part_symmetries", "rest_resolvability", "view_resolves"]

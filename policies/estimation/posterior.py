@@ -1,0 +1,264 @@
+"""A pose posterior that lives through an episode: evidence from every real view.
+
+Alg. 1 as the paper writes it forgets: each real view's hypotheses replace the last, and the
+returned pose is the estimate of the last view, even when an earlier view was the one that
+saw the part's feature.  :class:`PosePosterior` keeps every view instead:
+
+* the hypotheses live in the sensing-arm **base frame**, so a pose estimated at one view is
+  compared with what any other view saw (camera poses from forward kinematics, the env's
+  ``camera_pose``);
+* each real view's hypotheses **join** the set; duplicates are merged by the estimator's
+  non-maximum suppression (``cluster_rot_deg`` / ``cluster_trans_frac`` of the diameter) and the
+  ``max_hypotheses`` best are kept;
+* every hypothesis is **scored on every real view's depth** with the estimator's
+  visibility-aware score (:meth:`PoseEstimator.score_poses`; a pose from another view first
+  gets a short ICP polish there, so a millimetre of misalignment is not counted against it);
+* the weights are ``softmax(mean_v score_v / T)`` at the estimator's calibrated temperature
+  ``T``: the per-view scores are **averaged**, not summed.  Views of one part are not
+  independent evidence (the same sensor model, the same systematic render mismatch), and a
+  sum compounds the noise-level score gaps between a part's symmetric twins: two views of a
+  face-down flange, each with H ~ 0.3, summed to H = 0.02 on a wrong 60-degree twin.  With the
+  mean, views that cannot tell the twins apart stay as ambiguous together as each alone,
+  while one view that sees the feature (score gaps of 0.05-0.15, against T = 0.0032) still
+  decides.  ``combine="sum"`` is the independent-views product, for comparison.  The
+  returned pose is the best hypothesis, the entropy the normalised entropy of the weights
+  (Eq. 1).
+
+A view without a valid estimate (the part out of view or hidden) adds no evidence: the
+posterior keeps what it had.
+
+:meth:`PosePosterior.predict` is the look-ahead the NBV agent ranks candidates with: under each
+of the top hypotheses taken as the truth, the part is imagined from the candidate
+(:class:`~policies.estimation.imagination.RobotImagination`), every hypothesis is scored on
+that imagined depth, and the posterior that view would give is formed; its entropy, averaged
+over the truths with their weights, is the candidate's expected posterior entropy.  This is
+``k`` renders and ``k`` score calls per candidate, no estimator run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activepose_envs.geometry import invert
+from activepose_envs.perception.hypotheses import cluster, softmax_weights
+from activepose_envs.perception.protocol import Observation, PoseEstimator, PoseHypotheses, normalized_entropy
+
+
+@dataclass(frozen=True)
+class PosteriorConfig:
+    """``max_hypotheses``: hypotheses kept (the estimator's ``top_n``, 12, so the entropy has
+    the single-view scale); ``temperature``: softmax temperature of the summed scores (``None``:
+    the estimator's calibrated ``config.temperature``); ``polish_iters``: ICP iterations a pose
+    from another view gets before it is scored on a view (0: score as given);
+    ``cluster_rot_deg`` / ``cluster_trans_frac``: the merge distance (the estimator's NMS);
+    ``combine``: ``"mean"`` (default) or ``"sum"`` of the per-view scores (module docstring)."""
+
+    max_hypotheses: int = 12
+    temperature: float | None = None
+    polish_iters: int = 3
+    cluster_rot_deg: float = 7.5
+    cluster_trans_frac: float = 0.1
+    combine: str = "mean"
+
+    def __post_init__(self) -> None:
+        if self.combine not in ("mean", "sum"):
+            raise ValueError(f"combine must be 'mean' or 'sum', got {self.combine!r}")
+        if self.max_hypotheses < 1:
+            raise ValueError(f"max_hypotheses must be >= 1, got {self.max_hypotheses}")
+        if self.temperature is not None and not self.temperature > 0:
+            raise ValueError(f"temperature must be > 0 (or None for the estimator's), got {self.temperature}")
+        if self.polish_iters < 0:
+            raise ValueError(f"polish_iters must be >= 0, got {self.polish_iters}")
+
+
+@dataclass
+class PosteriorView:
+    """One real view the posterior holds: the observation and the camera it was taken from."""
+
+    obs: Observation
+    T_base_cam: NDArray[np.float64]
+
+
+@dataclass
+class Prediction:
+    """The look-ahead at one candidate view (:meth:`PosePosterior.predict`)."""
+
+    entropy: float  # expected posterior entropy after the view (1 where the part would not be seen)
+    entropies: NDArray[np.float64]  # per assumed truth
+    truth_weights: NDArray[np.float64]  # the renormalised weights of the assumed truths
+    visible: NDArray[np.bool_]  # per assumed truth: would the part be seen
+    views: list = field(default_factory=list)  # the imagined views (ImaginedView), per truth
+
+
+class PosePosterior:
+    """Pose hypotheses over an episode (module docstring).
+
+    Args:
+        estimator: any :class:`PoseEstimator` (it must implement ``score_poses``).
+        diameter: the part's diameter in metres (the merge distance scales with it).
+        config: :class:`PosteriorConfig`.
+    """
+
+    def __init__(self, estimator: PoseEstimator, diameter: float, config: PosteriorConfig = PosteriorConfig()):
+        if not hasattr(estimator, "score_poses"):
+            raise TypeError(f"{type(estimator).__name__} has no score_poses(obs, poses); the posterior needs an "
+                            "estimator that scores given poses (see activepose_envs.perception.protocol)")
+        if not diameter > 0:
+            raise ValueError(f"diameter must be > 0 metres, got {diameter}")
+        self.estimator = estimator
+        self.diameter = float(diameter)
+        self.config = config
+        est_cfg = getattr(estimator, "config", None)
+        self.temperature = float(config.temperature if config.temperature is not None
+                                 else getattr(est_cfg, "temperature", 0.0032))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget every view."""
+        self.views: list[PosteriorView] = []
+        self.poses = np.zeros((0, 4, 4))  # T_base_obj
+        self.scores = np.zeros((0, 0))  # (hypotheses, views); NaN where a view gives no evidence
+        self.n_lost = 0  # views that gave no evidence
+
+    @property
+    def valid(self) -> bool:
+        return len(self.poses) > 0
+
+    @property
+    def total_scores(self) -> NDArray[np.float64]:
+        """The combined per-view scores of each hypothesis (mean or sum, ``config.combine``;
+        views without evidence left out): the weights are ``softmax(total_scores / T)``."""
+        if self.scores.size == 0:
+            return np.zeros(len(self.poses))
+        return self._combine(self.scores)
+
+    def _combine(self, S: NDArray) -> NDArray[np.float64]:
+        total = np.nansum(S, axis=1)
+        if self.config.combine == "sum":
+            return total
+        n = np.maximum(np.sum(~np.isnan(S), axis=1), 1)
+        return total / n
+
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        return softmax_weights(self.total_scores, self.temperature) if self.valid else np.zeros(0)
+
+    @property
+    def entropy(self) -> float:
+        """Normalised entropy of the weights (1 without hypotheses)."""
+        return normalized_entropy(self.weights) if self.valid else 1.0
+
+    @property
+    def best(self) -> NDArray[np.float64]:
+        """The highest-weighted ``T_base_obj``; ``ValueError`` before any valid view."""
+        if not self.valid:
+            raise ValueError("the posterior has no hypothesis yet (no view gave a valid estimate)")
+        return self.poses[int(np.argmax(self.total_scores))].copy()
+
+    def top(self, k: int, min_ratio: float = 0.0) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Indices of the ``k`` heaviest hypotheses with weight >= ``min_ratio`` x the best, and
+        their weights renormalised to 1."""
+        w = self.weights
+        idx = np.argsort(-w, kind="stable")[: max(1, int(k))]
+        idx = idx[w[idx] >= min_ratio * w[idx[0]]]
+        return idx, w[idx] / w[idx].sum()
+
+    def hypotheses_in(self, T_base_cam: NDArray) -> PoseHypotheses:
+        """The posterior as :class:`PoseHypotheses` in the camera ``T_base_cam`` (best first)."""
+        if not self.valid:
+            return PoseHypotheses.invalid("no view gave a valid estimate")
+        order = np.argsort(-self.total_scores, kind="stable")
+        T_cam_base = invert(np.asarray(T_base_cam, dtype=float))
+        return PoseHypotheses(T_cam_base @ self.poses[order], self.weights[order], self.total_scores[order],
+                              extras={"posterior_views": len(self.views)})
+
+    # ------------------------------------------------------------------ evidence
+    def _score_on(self, view: PosteriorView, T_base_obj: NDArray, polish: bool) -> NDArray[np.float64]:
+        if len(T_base_obj) == 0:
+            return np.zeros(0)
+        T = invert(view.T_base_cam) @ T_base_obj
+        kw = {"polish_iters": self.config.polish_iters} if polish and self.config.polish_iters > 0 else {}
+        try:
+            return np.asarray(self.estimator.score_poses(view.obs, T, **kw), dtype=float)
+        except TypeError:  # an estimator whose score_poses takes no polish option
+            return np.asarray(self.estimator.score_poses(view.obs, T), dtype=float)
+
+    def add_view(self, obs: Observation, T_base_cam: NDArray, hypotheses: PoseHypotheses | None) -> bool:
+        """Add a real view and its estimate; returns whether the view gave evidence.
+
+        ``hypotheses`` are that view's own (``T_cam_obj``, as the estimator returned them);
+        ``None`` or invalid: the view adds no hypotheses, and it adds evidence only if its mask
+        has valid depth (a view that lost the part changes nothing)."""
+        T_base_cam = np.asarray(T_base_cam, dtype=float)
+        view = PosteriorView(obs, T_base_cam.copy())
+        new = (T_base_cam @ hypotheses.poses) if hypotheses is not None and hypotheses.valid else np.zeros((0, 4, 4))
+        s_old_on_new = self._score_on(view, self.poses, polish=True)
+        if len(self.poses) and np.all(np.isnan(s_old_on_new)) and len(new) == 0:
+            self.n_lost += 1
+            return False
+        if not len(self.poses) and not len(new):
+            self.n_lost += 1
+            return False
+        # the new view's own hypotheses keep the estimator's scores there (refined on that view)
+        s_new_on_new = np.asarray(hypotheses.scores, dtype=float) if len(new) else np.zeros(0)
+        old_views_on_new = np.column_stack([self._score_on(v, new, polish=True) for v in self.views]) \
+            if self.views and len(new) else np.zeros((len(new), len(self.views)))
+        S = np.zeros((len(self.poses) + len(new), len(self.views) + 1))
+        if len(self.poses):
+            S[: len(self.poses), :-1] = self.scores
+            S[: len(self.poses), -1] = s_old_on_new
+        if len(new):
+            S[len(self.poses):, :-1] = old_views_on_new
+            S[len(self.poses):, -1] = s_new_on_new
+        poses = np.concatenate([self.poses, new]) if len(new) else self.poses
+        total = self._combine(S)
+        keep = cluster(poses, total, self.config.cluster_rot_deg, self.config.cluster_trans_frac * self.diameter,
+                       self.config.max_hypotheses)
+        self.poses, self.scores = poses[keep].copy(), S[keep].copy()
+        self.views.append(view)
+        if np.all(np.isnan(S[:, -1])):
+            self.n_lost += 1
+            return False
+        return True
+
+    # ------------------------------------------------------------------ look-ahead
+    def weights_after(self, scores: NDArray) -> NDArray[np.float64]:
+        """The weights the posterior would have with one more view scoring the hypotheses ``scores``."""
+        s = np.asarray(scores, dtype=float)[:, None]
+        S = np.hstack([self.scores, s]) if self.scores.size else s
+        return softmax_weights(self._combine(S), self.temperature)
+
+    def predict(self, imagination, T_base_cam: NDArray, k: int = 3, min_ratio: float = 0.1) -> Prediction:
+        """Expected posterior entropy after a view from ``T_base_cam`` (module docstring).
+
+        ``imagination``: a :class:`~policies.estimation.imagination.RobotImagination` (the part
+        rendered at a ``T_base_obj`` from a ``T_base_cam``).  Under each of the ``k`` heaviest
+        hypotheses (weight >= ``min_ratio`` x the best) taken as the truth, the view is imagined
+        and the posterior it would give is formed; a truth under which the part would not be
+        seen counts as entropy 1."""
+        if not self.valid:
+            raise ValueError("predict needs a posterior with hypotheses")
+        idx, wt = self.top(k, min_ratio)
+        T_base_cam = np.asarray(T_base_cam, dtype=float)
+        T_cam_base = invert(T_base_cam)
+        H = np.ones(len(idx))
+        vis = np.zeros(len(idx), dtype=bool)
+        views = []
+        for n, i in enumerate(idx):
+            v = imagination.imagine(T_base_cam, self.poses[i])
+            views.append(v)
+            if not v.visible:
+                continue
+            s = np.asarray(self.estimator.score_poses(v.obs, T_cam_base @ self.poses), dtype=float)
+            if np.all(np.isnan(s)):
+                continue
+            vis[n] = True
+            H[n] = normalized_entropy(self.weights_after(s))
+        return Prediction(float(np.dot(wt, H)), H, wt, vis, views)
+
+
+__all__ = ["PosePosterior", "PosteriorConfig", "PosteriorView", "Prediction"]
