@@ -54,11 +54,13 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     from benchmarks.assembly import RESULTS_VERSION as ASM_V, version_of
     from benchmarks.estimation import CARRIED, RESULTS_VERSION, current_record
 
-    old = {"version": 2, "methods": {"fixed_view": {"success": True}, "activepose": {"success": False}}}
-    assert 2 in CARRIED and "activepose" not in CARRIED[2]
-    kept = current_record(old)  # Fixed-View asks no assessor: its trial stands; ActivePose's is rerun
+    # Version 5 (placements that say what they are, the posterior agent) carries nothing over.
+    assert CARRIED == {}
+    old = {"version": 4, "methods": {"fixed_view": {"success": True}, "activepose": {"success": False}}}
+    assert current_record(old) is None
+    monkeypatch.setitem(CARRIED, 4, ("fixed_view",))  # a carried method's trials stand, the rest rerun
+    kept = current_record(old)
     assert set(kept["methods"]) == {"fixed_view"} and set(old["methods"]) == {"fixed_view", "activepose"}
-    assert current_record({"version": 2, "methods": {"activepose": {}}}) is None
     assert current_record({"version": 1, "methods": {"fixed_view": {}}}) is None
     now = {"version": RESULTS_VERSION, "methods": {"activepose": {}}}
     assert current_record(now) is now

@@ -33,7 +33,7 @@ def setup(tmp_path_factory):
 def test_stops_at_once_on_an_unambiguous_view(setup):
     part, est, assessor, env = setup
     # tau = 1: every p_amb < 1, so the first view is judged unambiguous.
-    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig(tau=1.0))
+    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig.paper(tau=1.0))
     trace = agent.run(env, seed=3)
     assert len(trace.views) == 1 and trace.views[0].decision == "stop:unambiguous"
     assert trace.moves == 0 and trace.info["nbv_count"] == 0 and trace.info["stopped"]
@@ -48,7 +48,7 @@ def test_stops_at_once_on_an_unambiguous_view(setup):
 def test_entropy_gated_stop_needs_both_signals(setup):
     part, est, assessor, env = setup
     # p_amb < tau = 1 always, but H < 0 never: the entropy-gated variant keeps looking.
-    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig(tau=1.0, stop_entropy=0.0, L=1))
+    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig.paper(tau=1.0, stop_entropy=0.0, L=1))
     trace = agent.run(env, seed=3)
     assert [v.decision for v in trace.views] == ["move", "stop:budget"] and trace.moves == 1
     assert make_agent("activepose_stopH", part, assessor, est).config.stop_entropy == 0.15
@@ -56,7 +56,7 @@ def test_entropy_gated_stop_needs_both_signals(setup):
 
 def test_takes_at_most_L_moves_and_picks_argmin_of_S(setup):
     part, est, assessor, env = setup
-    cfg = ActivePoseConfig(tau=0.0, L=2)  # never unambiguous: the budget ends the episode
+    cfg = ActivePoseConfig.paper(tau=0.0, L=2)  # never unambiguous: the budget ends the episode
     agent = ActivePoseAgent(part, assessor, est, cfg)
     trace = agent.run(env, seed=5)
     assert trace.moves == 2 == trace.info["nbv_count"]
@@ -80,18 +80,18 @@ def test_baselines_follow_their_definitions(setup):
     tr = fixed.run(env, seed=7)
     assert len(tr.views) == 1 and tr.moves == 0 and tr.views[0].decision == "stop:fixed_view"
 
-    rnd = RandomNBVAgent(part, assessor, est, ActivePoseConfig(tau=0.0))
+    rnd = RandomNBVAgent(part, assessor, est, ActivePoseConfig.paper(tau=0.0))
     tr = rnd.run(env, seed=7)
     assert tr.moves == 1 and len(tr.views) == 2 and tr.views[-1].decision == "stop:budget"
     assert np.isnan(tr.views[0].candidates[0].score)  # random: no scoring at all
 
-    ent = make_agent("entropy_nbv", part, assessor, est, ActivePoseConfig(tau=0.0, L=1))
+    ent = make_agent("entropy_nbv", part, assessor, est, ActivePoseConfig.paper(tau=0.0, L=1))
     tr = ent.run(env, seed=7)
     v = tr.views[0]
     assert ent.config.lam == 1.0 and all(c.score == c.entropy for c in v.candidates)
     assert v.chosen == int(np.argmin([c.entropy for c in v.candidates]))
 
-    ass = make_agent("assessor_nbv", part, assessor, est, ActivePoseConfig(tau=0.0, L=1))
+    ass = make_agent("assessor_nbv", part, assessor, est, ActivePoseConfig.paper(tau=0.0, L=1))
     tr = ass.run(env, seed=7)
     v = tr.views[0]
     assert ass.config.lam == 0.0 and all(c.score == c.p_amb for c in v.candidates)
@@ -149,3 +149,45 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="K_u"):
         ActivePoseConfig(K_u=0)
     assert dataclasses.asdict(ActivePoseConfig())["M"] == 12
+
+
+#: Decisions of Alg. 1 as the agent made them before the posterior agent existed (commit 40be9e6,
+#: ``ActivePoseConfig(tau=0.0, L=2)``, the module's peg fixture, random placement): per seed the
+#: decisions, the chosen candidates, every candidate's S and the returned pose.
+ALG1_DECISIONS = {5: {"decisions": ["move", "move", "stop:budget"], "chosen": [10, 1, None], "S": [[0.720796, 0.689849, 0.624705, 0.688517, 0.778268, 0.602693, 0.44135, 0.410566, 0.584757, 0.591881, 0.391705, 0.645634], [0.462273, 0.118718, 0.321472, 0.669352, 0.482021, 0.68731, 0.754008, 0.641657, 0.512162, 0.346538, 0.81678, 0.305778], []], "final": [[0.995116, -0.018356, -0.096989, 0.407116], [0.096948, -0.003085, 0.995285, -0.406942], [-0.018568, -0.999827, -0.00129, 0.005965], [0.0, 0.0, 0.0, 1.0]]}, 7: {"decisions": ["move", "move", "stop:budget"], "chosen": [7, 7, None], "S": [[0.684922, 0.572247, 0.600546, 0.5333, 0.505498, 0.731118, 0.689573, 0.365236, 0.79449, 0.600543, 0.635084, 0.688224], [0.701877, 0.683798, 0.633937, 0.607941, 0.672008, 0.765597, 0.675401, 0.50326, 0.538673, 0.621165, 0.715659, 0.683044], []], "final": [[-0.158016, 0.033453, -0.98687, 0.394998], [0.9665, -0.199476, -0.161516, -0.347932], [-0.20226, -0.979332, -0.000812, 0.006001], [0.0, 0.0, 0.0, 1.0]]}}
+
+
+@pytest.mark.parametrize("seed", [5, 7])
+def test_paper_config_reproduces_alg1_decisions(setup, seed):
+    part, est, assessor, env = setup
+    agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig.paper(tau=0.0, L=2))
+    tr = agent.run(env, seed=seed)
+    want = ALG1_DECISIONS[seed]
+    assert [v.decision for v in tr.views] == want["decisions"]
+    assert [v.chosen for v in tr.views] == want["chosen"]
+    for v, S in zip(tr.views, want["S"]):
+        assert np.allclose([c.score for c in v.candidates], S, atol=1e-4)
+    assert np.allclose(tr.final_pose, want["final"], atol=1e-4)
+    assert agent.posterior is None  # Alg. 1 keeps no memory across views
+
+
+def test_default_agent_returns_the_posterior_and_reports_what_it_could_not_resolve(setup):
+    part, est, assessor, env = setup
+    cfg = ActivePoseConfig(tau=0.0, L=2, stop_confident_entropy=None)  # never unambiguous: budget ends it
+    agent = ActivePoseAgent(part, assessor, est, cfg)
+    tr = agent.run(env, seed=5)
+    assert [v.decision for v in tr.views] == ["move", "move", "stop:budget"]
+    post = agent.posterior
+    assert len(post.views) == 3 and post.valid
+    # the returned pose and entropy are the posterior's, over all three views
+    assert np.allclose(tr.final_pose, post.best) and tr.final_entropy == pytest.approx(post.entropy)
+    assert post.scores.shape[1] == 3 and np.isfinite(post.scores).all()
+    for v in tr.views[:2]:  # candidates ranked under the posterior: S = lam H~ + (1 - lam) p~, argmin chosen
+        S = np.array([c.score for c in v.candidates])
+        assert np.allclose(S, cfg.lam * np.array([c.entropy for c in v.candidates])
+                           + (1 - cfg.lam) * np.array([c.p_amb for c in v.candidates]))
+        assert v.chosen == int(np.argmin(S)) and "posterior_predict" in v.timings_ms
+    # stopped on the budget: the agent told the env it is ambiguous, and which hypotheses remain
+    assert tr.ambiguous and tr.info["reported_ambiguous"] and tr.remaining
+    assert all(T.shape == (4, 4) for T, _ in tr.remaining)
+    assert sum(w for _, w in tr.remaining) == pytest.approx(1.0)
