@@ -15,7 +15,9 @@ no such view at all: no camera above the table can resolve it.
   (every start rotation of a grid refined by point-to-point ICP; those whose surface lands
   within ``near_symmetry_tol`` diameters of itself, merged).
 * The view set: ``n_directions`` directions spread evenly (Fibonacci) over the hemisphere
-  above ``min_elevation_deg`` at ``standoff``, rendered noise-free on the table
+  above ``min_elevation_deg`` (G's lowest) at ``standoff`` (the nearest of G's range: the most
+  pixels, so a configuration judged unresolvable is so from every standoff), rendered
+  noise-free on the table
   (:class:`~activepose_envs.object_scene.ObjectScene`); a pixel counts when the depths differ by
   more than ``max(depth_tol_m, tol_sigmas * sigma_z(z))`` (the D435 axial noise at that
   depth), a view resolves ``S`` when at least ``max(min_pixels, min_fraction * mask)`` pixels
@@ -23,8 +25,8 @@ no such view at all: no camera above the table can resolve it.
 * Per resting pose, which directions resolve (:class:`RestResolvability`) is yaw- and
   position-invariant in the resting frame and cached on disk
   (``$ACTIVEPOSE_CACHE_DIR/resolvability/``); whether a configuration is resolvable then only
-  asks whether the sensing arm reaches one of those directions there (a reachability
-  callback, e.g. the env's IK).
+  asks whether the sensing arm reaches one of those directions there, at any of
+  ``reach_standoffs`` (a reachability callback, e.g. the env's IK).
 """
 
 from __future__ import annotations
@@ -55,9 +57,10 @@ class ResolvabilityConfig:
     a near-symmetry of a CAD file without a twin; ``near_symmetry_min_deg``: smaller rotations
     count as the identity."""
 
-    n_directions: int = 64
+    n_directions: int = 128
     min_elevation_deg: float = 20.0
-    standoff: float = 0.40
+    standoff: float = 0.30
+    reach_standoffs: tuple[float, ...] = (0.30, 0.40, 0.50)
     depth_tol_m: float = 0.002
     tol_sigmas: float = 3.0
     min_pixels: int = 30
@@ -255,22 +258,23 @@ def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig 
 
 
 def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_rest: NDArray, centre_obj: NDArray,
-                             standoff: float, reachable: Callable[[NDArray], bool], max_checks: int = 64
+                             standoffs: tuple[float, ...], reachable: Callable[[NDArray], bool]
                              ) -> tuple[bool, int]:
     """Is a configuration resolvable: does ``reachable(T_world_cam)`` accept a view from one of
     ``rest``'s resolving directions, turned by the configuration's yaw (``T_world_obj`` against
-    its resting pose ``T_rest``)? Returns ``(resolvable, reachable resolving directions found)``
-    after at most ``max_checks`` reachability checks (stops at the first)."""
+    its resting pose ``T_rest``), at one of ``standoffs``? Returns ``(resolvable, reachability
+    checks made)``; stops at the first reachable view."""
     if not rest.any:
         return False, 0
     R_yaw = np.asarray(T_world_obj, dtype=float)[:3, :3] @ np.asarray(T_rest, dtype=float)[:3, :3].T
     c = np.asarray(T_world_obj, dtype=float)[:3, :3] @ centre_obj + np.asarray(T_world_obj, dtype=float)[:3, 3]
-    order = np.flatnonzero(rest.resolves)
-    for n, k in enumerate(order[:max_checks]):
-        d = R_yaw @ rest.directions[k]
-        if reachable(look_at(c + standoff * d, c)):
-            return True, n + 1
-    return False, 0
+    n = 0
+    for r in standoffs:
+        for k in np.flatnonzero(rest.resolves):
+            n += 1
+            if reachable(look_at(c + r * (R_yaw @ rest.directions[k]), c)):
+                return True, n
+    return False, n
 
 
 __all__ = ["ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",

@@ -203,8 +203,10 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 #: (``EmbeddedConfig.view_state``, on by default): again every method but Fixed-View is rerun.
 #: 5: placements that say what they are (``high_entropy`` only resolvable configurations,
 #: ``hidden_feature`` new, ``random`` reports resolvability), ``activepose`` is the posterior
-#: agent and ``activepose_paper`` Alg. 1: nothing earlier carries over.
-RESULTS_VERSION = 5
+#: agent and ``activepose_paper`` Alg. 1: nothing earlier carries over. 6: resolvability over 128
+#: directions at 0.3 m reached at 0.3-0.5 m (was 64 at 0.4 m), the posterior's polished poses and
+#: profile scores: rerun.
+RESULTS_VERSION = 6
 #: Earlier versions whose trials of these methods still stand (nothing they run changed since).
 CARRIED: dict[int, tuple[str, ...]] = {}
 

@@ -54,7 +54,7 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     from benchmarks.assembly import RESULTS_VERSION as ASM_V, version_of
     from benchmarks.estimation import CARRIED, RESULTS_VERSION, current_record
 
-    # Version 5 (placements that say what they are, the posterior agent) carries nothing over.
+    # Versions 5-6 (placements that say what they are, the posterior agent) carry nothing over.
     assert CARRIED == {}
     old = {"version": 4, "methods": {"fixed_view": {"success": True}, "activepose": {"success": False}}}
     assert current_record(old) is None

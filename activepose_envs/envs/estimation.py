@@ -253,7 +253,7 @@ class EstimationEnv(gym.Env):
             return bool(self.ik.solve(self.T_base_world @ T_world_cam, q).feasible)
 
         ok, _ = configuration_resolvable(rest, T_world_obj, self.stable_poses.transforms[rest_index],
-                                         self.part.mesh.bounds.mean(axis=0), ResolvabilityConfig().standoff,
+                                         self.part.mesh.bounds.mean(axis=0), ResolvabilityConfig().reach_standoffs,
                                          reachable)
         return ok
 
@@ -305,16 +305,24 @@ class EstimationEnv(gym.Env):
         self._noise_rng = np.random.default_rng(rng.integers(2**63))
         self._nbv_count = 0
         self._steps = 0
+        promised = 0
         for _ in range(50):
             mujoco.mj_resetDataKeyframe(self.model, self.data, self.workcell.ids.key_home)
             sample = self._placement(self, rng)
             if getattr(self._placement, "require", None) is not None and sample.resolvable is None:
+                promised += 1
                 continue  # the placement found no position/yaw of the kind it promises: draw again
             self._settle_object(sample.T_world_obj)
             if self._place_camera(sample.view_direction, sample.standoff, rng, sample.exact_view):
                 self._placement_sample = sample
                 break
         else:
+            if promised == 50:
+                kind = "resolvable" if self._placement.require == "resolvable" else "unresolvable by every reachable view"
+                raise RuntimeError(
+                    f"placement {self.placement_name!r}: no configuration of {self.part.name!r} drawn in 50 tries was "
+                    f"{kind} (activepose_envs.resolvability); this part hardly has such configurations in this "
+                    "workcell; use another placement")
             raise RuntimeError(
                 f"could not find a reachable first view of {self.part.name!r} after 50 placements; "
                 "check the workspace in WorkcellConfig"

@@ -518,7 +518,9 @@ class RenderCompareEstimator:
         swept = np.concatenate([o[1:] for o in out]) if out else np.zeros((0, 4, 4))
         return swept, np.asarray(ratios)
 
-    def score_poses(self, obs: Observation, poses: NDArray, polish_iters: int = 0) -> NDArray[np.float64]:
+    def score_poses(self, obs: Observation, poses: NDArray, polish_iters: int = 0, return_poses: bool = False,
+                    cells: int | None = None
+                    ) -> NDArray[np.float64] | tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The visibility-aware score of each given pose ``T_cam_obj`` ``(P, 4, 4)`` on ``obs``,
         on the finest grid (``final_cells``), the scale the weights' temperature is calibrated on.
 
@@ -527,26 +529,34 @@ class RenderCompareEstimator:
         likelihood: a pose estimated on another view is judged by the best fit within its
         basin, so a millimetre of misalignment between views does not count as evidence
         against it).  All NaN when the view gives no evidence (empty mask, too little depth).
+        ``return_poses``: also return the poses the scores belong to (the polished copy where it
+        scored better, else the given pose). ``cells``: grid cells across the region (default
+        ``final_cells``; ``fine_cells`` scores about four times faster, for look-ahead on
+        imagined views).
         """
         P = np.asarray(poses, dtype=float)
         if P.ndim != 3 or P.shape[1:] != (4, 4):
             raise ValueError(f"poses must be an (P, 4, 4) array of T_cam_obj, got shape {P.shape}")
         if len(P) == 0:
-            return np.zeros(0)
+            return (np.zeros(0), P.copy()) if return_poses else np.zeros(0)
         prep = self._prepare(obs)
         if isinstance(prep, str):
-            return np.full(len(P), np.nan)
+            nan = np.full(len(P), np.nan)
+            return (nan, P.copy()) if return_poses else nan
         cfg = self.config
-        grid = self._grid(prep, cfg.final_cells)
+        grid = self._grid(prep, int(cells) if cells else cfg.final_cells)
         P = np.ascontiguousarray(P)
         s, _ = self._score(P, prep, grid)
+        out = P.copy()
         if polish_iters > 0:
             end = max(cfg.icp_end_tau * prep.tau, 2.0 * self.model.voxel)
             Q = P.copy()
             self._icp(Q, prep, np.full(int(polish_iters), end))
             sq, _ = self._score(Q, prep, grid)
-            s = np.maximum(s, sq)
-        return s
+            better = sq > s
+            out[better] = Q[better]
+            s = np.where(better, sq, s)
+        return (s, out) if return_poses else s
 
     def reweight(self, hyp: PoseHypotheses, temperature: float) -> PoseHypotheses:
         """The same hypotheses with weights recomputed at another ``temperature``."""

@@ -12,7 +12,11 @@ saw the part's feature.  :class:`PosePosterior` keeps every view instead:
   ``max_hypotheses`` best are kept;
 * every hypothesis is **scored on every real view's depth** with the estimator's
   visibility-aware score (:meth:`PoseEstimator.score_poses`; a pose from another view first
-  gets a short ICP polish there, so a millimetre of misalignment is not counted against it);
+  gets a short ICP polish there, so a millimetre of misalignment is not counted against it;
+  where the polish on a view fits it better, the hypothesis moves to the polished pose and
+  is scored again on the earlier views, so a hypothesis a few degrees off a continuous symmetry
+  converges onto the pose every view agrees on instead of standing in for it; every view
+  polishes every hypothesis, in the order the views came, before all are scored);
 * the weights are ``softmax(mean_v score_v / T)`` at the estimator's calibrated temperature
   ``T``: the per-view scores are **averaged**, not summed.  Views of one part are not
   independent evidence (the same sensor model, the same systematic render mismatch), and a
@@ -54,7 +58,10 @@ class PosteriorConfig:
     the estimator's calibrated ``config.temperature``); ``polish_iters``: ICP iterations a pose
     from another view gets before it is scored on a view (0: score as given);
     ``cluster_rot_deg`` / ``cluster_trans_frac``: the merge distance (the estimator's NMS);
-    ``combine``: ``"mean"`` (default) or ``"sum"`` of the per-view scores (module docstring)."""
+    ``combine``: ``"mean"`` (default) or ``"sum"`` of the per-view scores (module docstring);
+    ``predict_cells``: score-grid cells across the region for the look-ahead's imagined views
+    (128, the estimator's fine grid: four times cheaper than the final 256; ``None``: the
+    estimator's default)."""
 
     max_hypotheses: int = 12
     temperature: float | None = None
@@ -62,6 +69,7 @@ class PosteriorConfig:
     cluster_rot_deg: float = 7.5
     cluster_trans_frac: float = 0.1
     combine: str = "mean"
+    predict_cells: int | None = 128
 
     def __post_init__(self) -> None:
         if self.combine not in ("mean", "sum"):
@@ -177,15 +185,21 @@ class PosePosterior:
                               extras={"posterior_views": len(self.views)})
 
     # ------------------------------------------------------------------ evidence
-    def _score_on(self, view: PosteriorView, T_base_obj: NDArray, polish: bool) -> NDArray[np.float64]:
+    def _score_on(self, view: PosteriorView, T_base_obj: NDArray, polish: bool, return_poses: bool = False):
+        """Scores of base-frame poses on one view (and, with ``return_poses``, the polished
+        base-frame poses they belong to)."""
         if len(T_base_obj) == 0:
-            return np.zeros(0)
+            return (np.zeros(0), T_base_obj.copy()) if return_poses else np.zeros(0)
         T = invert(view.T_base_cam) @ T_base_obj
         kw = {"polish_iters": self.config.polish_iters} if polish and self.config.polish_iters > 0 else {}
         try:
-            return np.asarray(self.estimator.score_poses(view.obs, T, **kw), dtype=float)
-        except TypeError:  # an estimator whose score_poses takes no polish option
-            return np.asarray(self.estimator.score_poses(view.obs, T), dtype=float)
+            if return_poses and kw:
+                s, P = self.estimator.score_poses(view.obs, T, return_poses=True, **kw)
+                return np.asarray(s, dtype=float), view.T_base_cam @ np.asarray(P, dtype=float)
+            s = np.asarray(self.estimator.score_poses(view.obs, T, **kw), dtype=float)
+        except TypeError:  # an estimator whose score_poses takes no polish / return_poses option
+            s = np.asarray(self.estimator.score_poses(view.obs, T), dtype=float)
+        return (s, T_base_obj.copy()) if return_poses else s
 
     def add_view(self, obs: Observation, T_base_cam: NDArray, hypotheses: PoseHypotheses | None) -> bool:
         """Add a real view and its estimate; returns whether the view gave evidence.
@@ -196,25 +210,20 @@ class PosePosterior:
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         view = PosteriorView(obs, T_base_cam.copy())
         new = (T_base_cam @ hypotheses.poses) if hypotheses is not None and hypotheses.valid else np.zeros((0, 4, 4))
-        s_old_on_new = self._score_on(view, self.poses, polish=True)
-        if len(self.poses) and np.all(np.isnan(s_old_on_new)) and len(new) == 0:
-            self.n_lost += 1
-            return False
         if not len(self.poses) and not len(new):
             self.n_lost += 1
             return False
-        # the new view's own hypotheses keep the estimator's scores there (refined on that view)
-        s_new_on_new = np.asarray(hypotheses.scores, dtype=float) if len(new) else np.zeros(0)
-        old_views_on_new = np.column_stack([self._score_on(v, new, polish=True) for v in self.views]) \
-            if self.views and len(new) else np.zeros((len(new), len(self.views)))
-        S = np.zeros((len(self.poses) + len(new), len(self.views) + 1))
-        if len(self.poses):
-            S[: len(self.poses), :-1] = self.scores
-            S[: len(self.poses), -1] = s_old_on_new
-        if len(new):
-            S[len(self.poses):, :-1] = old_views_on_new
-            S[len(self.poses):, -1] = s_new_on_new
-        poses = np.concatenate([self.poses, new]) if len(new) else self.poses
+        if not len(new) and np.all(np.isnan(self._score_on(view, self.poses, polish=False))):
+            self.n_lost += 1  # the view lost the part: no evidence, nothing changes
+            return False
+        poses = np.concatenate([self.poses, new]) if len(new) else self.poses.copy()
+        views = self.views + [view]
+        # Each view polishes every hypothesis (kept where it fits that view better), so poses
+        # estimated on different views converge onto the pose all of them agree on; then every
+        # hypothesis is scored on every view by the best fit within its basin (profile likelihood).
+        for v in views:
+            _, poses = self._score_on(v, poses, polish=True, return_poses=True)
+        S = np.column_stack([self._score_on(v, poses, polish=True) for v in views])
         total = self._combine(S)
         keep = cluster(poses, total, self.config.cluster_rot_deg, self.config.cluster_trans_frac * self.diameter,
                        self.config.max_hypotheses)
@@ -253,7 +262,13 @@ class PosePosterior:
             views.append(v)
             if not v.visible:
                 continue
-            s = np.asarray(self.estimator.score_poses(v.obs, T_cam_base @ self.poses), dtype=float)
+            P = T_cam_base @ self.poses
+            try:
+                s = self.estimator.score_poses(v.obs, P, cells=self.config.predict_cells) \
+                    if self.config.predict_cells else self.estimator.score_poses(v.obs, P)
+            except TypeError:  # an estimator without a grid option
+                s = self.estimator.score_poses(v.obs, P)
+            s = np.asarray(s, dtype=float)
             if np.all(np.isnan(s)):
                 continue
             vis[n] = True
