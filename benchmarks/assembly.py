@@ -30,7 +30,8 @@ from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_
 
 DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
-          "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (NBV + diffusion tracker)",
+          "random_nbv+pose_servo": "Random-NBV + Pose-Servo", "activepose": "ActivePose (posterior NBV + diffusion tracker)",
+          "activepose_paper": "ActivePose, Alg. 1 (NBV + diffusion tracker)",
           "activepose_stopH": "ActivePose, stop needs p_amb < tau and H < 0.15 (NBV + diffusion tracker; ablation)",
           "activepose_cnn": "ActivePose, assessor + polar CNN (NBV + diffusion tracker; ablation)",
           "oracle+pose_servo": "Reference: true pose handed over + Pose-Servo (privileged)"}
@@ -90,10 +91,12 @@ def _setup(method_name: str, job: dict):
 #: hand then hid the peg from: seeds 36, 54; archive/assembly_v10*.md). 12: the embedded
 #: assessor's geometry stage (``EmbeddedConfig.view_state``, on by default): the methods whose
 #: estimation asks the assessor (Random-NBV, ActivePose and its variants) are rerun; the others
-#: keep their version 11 trials.
-RESULTS_VERSION = 12
+#: keep their version 11 trials. 13: ``activepose`` is the default posterior agent (Alg. 1 is
+#: ``activepose_paper``); the Alg. 1-based methods keep their version 12 trials.
+RESULTS_VERSION = 13
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
-METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11}
+METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11,
+                                   "random_nbv+pose_servo": 12, "activepose_stopH": 12, "activepose_cnn": 12}
 
 
 def version_of(method: str) -> int:

@@ -303,47 +303,57 @@ def run_trial(job: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- Table IV
-def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str) -> list[dict]:
-    """Table IV components on ``n`` ambiguous first views per object (this process, no memo)."""
+TIMING_KEYS = ("estimate", "assess", "posterior", "candidates", "imagine_renders", "imagined_estimates",
+               "posterior_predict", "imagined_assess", "nbv_evaluation")
+
+
+def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
+                   methods: tuple[str, ...] = ("activepose", "activepose_paper")) -> list[dict]:
+    """Table IV components on ``n`` ambiguous first views per object and method (this process,
+    no memo). The NBV cycle is the decision, the move and the new view's estimate (with the
+    posterior update where the agent keeps one), end to end."""
     import gymnasium as gym
 
     import activepose_envs  # noqa: F401
     from activepose_envs.objects import resolve_object
     from activepose_envs.perception import RenderCompareEstimator
-    from policies.estimation import ActivePoseAgent
+    from policies.estimation import make_agent
 
     rows = []
     for obj in objects:
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
-        agent = ActivePoseAgent(part, build_assessor(part, est, assessor_kind, "activepose"), est)
+        assessor = build_assessor(part, est, assessor_kind, "activepose")
         env = gym.make("ActivePose/Estimation-v0", object=part, placement="high_entropy")
-        rec: dict[str, list[float]] = defaultdict(list)
-        s = seed
-        while len(rec["nbv_evaluation"]) < n and s < seed + 10 * n:
-            obs, info = env.reset(seed=s)
-            agent.reset(seed=s)
-            s += 1
-            t0 = time.perf_counter()
-            action = agent.act(obs)
-            v = agent.trace.views[-1]
-            if v.decision != "move":
-                continue
-            tm = v.timings_ms
-            for k in ("estimate", "assess", "candidates", "imagine_renders", "imagined_estimates", "nbv_evaluation"):
-                rec[k].append(tm.get(k, float("nan")))
-            t1 = time.perf_counter()
-            obs, _, term, trunc, info = env.step(action)
-            t2 = time.perf_counter()
-            agent.estimate_view(obs)
-            t3 = time.perf_counter()
-            rec["arm_motion_step"].append((t2 - t1) * 1e3)
-            rec["sim_motion_s"].append(float(info.get("motion", {}).get("duration_s", float("nan"))))
-            rec["nbv_cycle"].append((t3 - t0) * 1e3)
-        agent.close()
+        for method in methods:
+            agent = make_agent(method, part, assessor, est)
+            rec: dict[str, list[float]] = defaultdict(list)
+            s = seed
+            while len(rec["nbv_evaluation"]) < n and s < seed + 10 * n:
+                obs, info = env.reset(seed=s)
+                agent.reset(seed=s)
+                s += 1
+                t0 = time.perf_counter()
+                action = agent.act(obs)
+                v = agent.trace.views[-1]
+                if v.decision != "move":
+                    continue
+                for k in TIMING_KEYS:
+                    rec[k].append(v.timings_ms.get(k, float("nan")))
+                t1 = time.perf_counter()
+                obs, _, term, trunc, info = env.step(action)
+                t2 = time.perf_counter()
+                agent.act(obs)  # the new view: estimate, assess, posterior update (then its own decision)
+                tm = agent.trace.views[-1].timings_ms
+                new_view_ms = sum(tm.get(k, 0.0) for k in ("estimate", "assess", "posterior"))
+                rec["arm_motion_step"].append((t2 - t1) * 1e3)
+                rec["sim_motion_s"].append(float(info.get("motion", {}).get("duration_s", float("nan"))))
+                rec["nbv_cycle"].append((t2 - t0) * 1e3 + new_view_ms)
+            agent.close()
+            rows.append({"object": object_label(obj), "method": method, "n": len(rec["nbv_evaluation"]),
+                         **{k: float(np.nanmedian(v)) if v and not np.all(np.isnan(v)) else float("nan")
+                            for k, v in rec.items()}})
         env.close()
-        rows.append({"object": object_label(obj), "n": len(rec["nbv_evaluation"]),
-                     **{k: float(np.median(v)) if v else float("nan") for k, v in rec.items()}})
     return rows
 
 
@@ -525,19 +535,22 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
     if timing:
-        keys = ["estimate", "imagine_renders", "assess", "candidates", "imagined_estimates", "nbv_evaluation",
-                "arm_motion_step", "sim_motion_s", "nbv_cycle"]
+        keys = list(TIMING_KEYS) + ["arm_motion_step", "sim_motion_s", "nbv_cycle"]
         text += ("\n## Table IV: runtime (medians, ms; this machine, 2 cores; `--timing` views of the high-entropy "
-                 "placement)\n\nestimate = estimator on one 640x480 view; imagine_renders = the M = 12 imagined "
-                 "renders; assess = one assessor call (1 crop); candidates = G with IK; imagined_estimates = "
-                 "the estimator on the 12 imagined views (2 threads); nbv_evaluation = candidates scored "
-                 "(renders + estimates + assessor); arm_motion_step = env.step of the move (IK + simulated "
-                 "min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; nbv_cycle = "
-                 "decision + move + new estimate, end to end.\n\n" + timing_prov + "\n\n")
-        text += "| object | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 2) + "\n"
+                 "placement)\n\nestimate = estimator on one 640x480 view; assess = one assessor call (1 crop); "
+                 "posterior = the episode posterior's update with the view; candidates = G with IK; "
+                 "imagine_renders / imagined_estimates = Alg. 1's M = 12 imagined renders and the estimator on "
+                 "them (2 threads); posterior_predict = the posterior look-ahead (each candidate imagined under up "
+                 "to 3 hypotheses, every hypothesis scored on each); imagined_assess = the assessor on the "
+                 "imagined crops; nbv_evaluation = all candidates scored; arm_motion_step = env.step of the move "
+                 "(IK + simulated min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; "
+                 "nbv_cycle = decision + move + the new view's estimate (and posterior update), end to end.\n\n"
+                 + timing_prov + "\n\n")
+        text += "| object | method | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 3) + "\n"
         for r in timing:
-            text += f"| {r['object']} | {r['n']} | " + " | ".join(
-                f"{r.get(k, float('nan')):.{2 if k == 'sim_motion_s' else 0}f}" for k in keys) + " |\n"
+            text += f"| {r['object']} | {LABELS.get(r.get('method', 'activepose_paper'), r.get('method'))} | " \
+                    f"{r['n']} | " + " | ".join(
+                        f"{r.get(k, float('nan')):.{2 if k == 'sim_motion_s' else 0}f}" for k in keys) + " |\n"
     _, md = write_table("estimation", header, rows, intro, out, sections=[text] if text else [])
     if values:
         bar_chart(out / "estimation_sr.png", placements, main_methods, values, cis,

@@ -179,7 +179,7 @@ class PegInHoleEnv(EstimationEnv):
         elif placement == "lying_high_entropy":  # the paper's ambiguous start, among the lying poses
             from ..perception.high_entropy import HighEntropyPlacement
 
-            place = HighEntropyPlacement(max_axis_tilt_deg=LyingPlacement.max_axis_tilt_deg)
+            place = HighEntropyPlacement(max_axis_tilt_deg=LyingPlacement.max_axis_tilt_deg, require=None)
         else:
             place = placement
         wc = workcell_config or PEG_IN_HOLE_WORKCELL

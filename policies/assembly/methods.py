@@ -8,10 +8,12 @@ method                     grasp-time estimation   camera during the insertion
 fixed_view+world_camera    Fixed-View              the fixed world camera tracks
 fixed_view+pose_servo      Fixed-View              wrist camera, Pose-Servo
 random_nbv+pose_servo      Random-NBV              wrist camera, Pose-Servo
-activepose                 ActivePose (Alg. 1)     wrist camera, diffusion tracker
-activepose_stopH           ActivePose, stop also   wrist camera, diffusion tracker
+activepose                 ActivePose (the default wrist camera, diffusion tracker
+                           posterior agent)
+activepose_paper           ActivePose (Alg. 1)     wrist camera, diffusion tracker
+activepose_stopH           Alg. 1, stop also       wrist camera, diffusion tracker
                            needs H < 0.15
-activepose_cnn             ActivePose, assessor    wrist camera, diffusion tracker
+activepose_cnn             Alg. 1, assessor        wrist camera, diffusion tracker
                            + polar CNN
 =========================  ======================  ==============================
 
@@ -59,6 +61,7 @@ METHODS: dict[str, AssemblyMethod] = {m.name: m for m in (
     AssemblyMethod("fixed_view+pose_servo", "fixed_view", "pose_servo"),
     AssemblyMethod("random_nbv+pose_servo", "random_nbv", "pose_servo"),
     AssemblyMethod("activepose", "activepose", "diffusion"),
+    AssemblyMethod("activepose_paper", "activepose_paper", "diffusion"),
     AssemblyMethod("activepose_stopH", "activepose_stopH", "diffusion"),  # ablation (module docstring)
     AssemblyMethod("activepose_cnn", "activepose_cnn", "diffusion"),  # ablation (module docstring)
     # Reference, not a method: the true pose handed over (privileged), i.e. what grasp, carry
@@ -118,7 +121,8 @@ def make_estimation_agent(kind: str, part, workcell_config=None):
 
         estimator = RenderCompareEstimator(part)
         assessor = EmbeddedAssessor.for_part(part, estimator, EmbeddedConfig(**EMBEDDED_ASSESSOR_VARIANTS[kind]))
-        return make_agent("activepose", part, assessor=assessor, estimator=estimator, workcell_config=workcell_config)
+        return make_agent("activepose_paper", part, assessor=assessor, estimator=estimator,
+                          workcell_config=workcell_config)
     return make_agent(kind, part, workcell_config=workcell_config)
 
 

@@ -336,9 +336,10 @@ class NBVAgent:
         if not self.trace.views:
             return
         v = self.trace.views[-1]
-        if v.hypotheses is not None and v.hypotheses.valid:
+        hyp = v.posterior if v.posterior is not None and v.posterior.valid else v.hypotheses
+        if hyp is not None and hyp.valid:  # the episode posterior where the agent keeps one
             T_cam = v.T_base_cam
-            yield "hypotheses", {"poses": [T_cam @ P for P in v.hypotheses.poses], "weights": v.hypotheses.weights,
+            yield "hypotheses", {"poses": [T_cam @ P for P in hyp.poses], "weights": hyp.weights,
                                  "entropy": v.entropy, "p_amb": None if np.isnan(v.p_amb) else v.p_amb}
         if v.candidates:
             scores = [0.0 if np.isnan(c.score) else c.score for c in v.candidates]
