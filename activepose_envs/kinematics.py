@@ -310,8 +310,31 @@ class ArmIK:
             reason = "collision"
         return IKResult(q_arm.copy(), feasible, converged, dp, dr, it, reason, contacts)
 
-    def _arm_contacts(self) -> list[tuple[str, str]]:
-        d, m = self._data, self.model
+    def path_contacts(self, qpos_start: NDArray[np.float64], q_target: NDArray[np.float64], steps: int = 16
+                      ) -> list[tuple[str, str]]:
+        """Contacts of the arm along the straight joint-space path from ``qpos_start`` (full qpos;
+        its arm joints are the start) to the arm joints ``q_target`` -- the path
+        :class:`~activepose_envs.trajectory.JointTrajectory` executes -- checked at ``steps``
+        evenly spaced configurations; empty when the path is clear. The other DoFs stay at
+        their ``qpos_start`` values."""
+        m = self.model
+        if getattr(self, "_path_data", None) is None:
+            self._path_data = mujoco.MjData(m)  # its own state: the IK's data stays untouched
+        d = self._path_data
+        q0 = np.asarray(qpos_start, dtype=float)
+        a0 = q0[self._qadr].copy()
+        a1 = np.asarray(q_target, dtype=float)
+        for s in np.linspace(0.0, 1.0, max(2, int(steps)))[1:]:
+            d.qpos[:] = q0
+            d.qpos[self._qadr] = a0 + s * (a1 - a0)
+            mujoco.mj_fwdPosition(m, d)
+            contacts = self._arm_contacts(d)
+            if contacts:
+                return contacts
+        return []
+
+    def _arm_contacts(self, d: mujoco.MjData | None = None) -> list[tuple[str, str]]:
+        d, m = (self._data if d is None else d), self.model
         out = []
         for i in range(d.ncon):
             c = d.contact[i]

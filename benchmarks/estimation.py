@@ -209,15 +209,23 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 RESULTS_VERSION = 6
 #: Earlier versions whose trials of these methods still stand (nothing they run changed since).
 CARRIED: dict[int, tuple[str, ...]] = {}
+#: Methods changed since :data:`RESULTS_VERSION`: their trials need this version (the others'
+#: stand). 7: the posterior agent checks the joint path of a candidate in its own model (the env
+#: executes that path and stops where the arm is blocked) and reports every move as unresolved.
+METHOD_VERSIONS: dict[str, int] = {"activepose": 7, "activepose_posterior_nbv": 7}
+
+
+def version_of(method: str) -> int:
+    """The results version a trial of ``method`` must have to be current."""
+    return METHOD_VERSIONS.get(method, RESULTS_VERSION)
 
 
 def current_record(r: dict) -> dict | None:
-    """``r`` as a trial of the current results version: as it is, only its carried methods
-    (:data:`CARRIED`), or ``None``."""
+    """``r`` with only its current method results (each of its method's version, or carried over
+    from an earlier version by :data:`CARRIED`), or ``None`` when none is current."""
     v = r.get("version", 1)
-    if v == RESULTS_VERSION:
-        return r
-    keep = {m: res for m, res in r["methods"].items() if m in CARRIED.get(v, ())}
+    keep = {m: res for m, res in r["methods"].items()
+            if res.get("version", v) == version_of(m) or m in CARRIED.get(v, ())}
     return {**r, "methods": keep} if keep else None
 
 
@@ -277,6 +285,7 @@ def run_trial(job: dict) -> dict:
         tr = agent.run(ctx["env"], seed=job["seed"])
         info = tr.info
         out["methods"][m] = {
+            "version": version_of(m),
             "success": bool(info.get("is_success", False)),
             "pose_correct": bool(info.get("pose_correct", False)),
             "correct_up_to_symmetry": bool(info.get("pose_correct_up_to_symmetry", False)),
@@ -601,7 +610,7 @@ def main(argv: list[str] | None = None) -> None:
         missing = [m for m in methods if m not in have[(object_label(j["object"]), j["placement"], j["seed"], j["assessor"])]]
         j["methods"] = missing
         j["key"] = (f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
-                    f"|v{RESULTS_VERSION}")
+                    f"|v{max([RESULTS_VERSION] + [version_of(m) for m in missing])}")
     jobs = [j for j in jobs if j["methods"]]
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "estimation_runs.json"

@@ -52,7 +52,8 @@ def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
 
 def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(monkeypatch):
     from benchmarks.assembly import RESULTS_VERSION as ASM_V, version_of
-    from benchmarks.estimation import CARRIED, RESULTS_VERSION, current_record
+    from benchmarks.estimation import CARRIED, METHOD_VERSIONS, RESULTS_VERSION, current_record
+    from benchmarks.estimation import version_of as est_version_of
 
     # Versions 5-6 (placements that say what they are, the posterior agent) carry nothing over.
     assert CARRIED == {}
@@ -62,8 +63,14 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     kept = current_record(old)
     assert set(kept["methods"]) == {"fixed_view"} and set(old["methods"]) == {"fixed_view", "activepose"}
     assert current_record({"version": 1, "methods": {"fixed_view": {}}}) is None
-    now = {"version": RESULTS_VERSION, "methods": {"activepose": {}}}
-    assert current_record(now) is now
+    now = {"version": RESULTS_VERSION, "methods": {"fixed_view": {}}}
+    assert current_record(now) == now
+    # a method changed since the results version needs trials of its own version; the others stand
+    assert est_version_of("activepose") == METHOD_VERSIONS["activepose"] > RESULTS_VERSION == est_version_of("fixed_view")
+    mixed = {"version": RESULTS_VERSION, "methods": {"fixed_view": {}, "activepose": {}}}
+    assert set(current_record(mixed)["methods"]) == {"fixed_view"}
+    fresh = {"version": RESULTS_VERSION, "methods": {"activepose": {"version": est_version_of("activepose")}}}
+    assert current_record(fresh) == fresh
     # Table V: version 12 (the assessor's geometry stage) reruns the methods whose estimation asks
     # the assessor; those that never ask it (Fixed-View, the oracle) keep their version 11 trials
     from benchmarks import assembly

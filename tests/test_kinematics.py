@@ -180,3 +180,28 @@ def test_start_slightly_past_a_joint_limit_does_not_crash(box_workcell):
     assert np.all(res.q <= ik.joint_upper + 1e-6)
     res2 = ik.solve(T, q)
     assert res2.feasible
+
+
+def test_path_contacts_find_what_the_executed_joint_path_hits(box_workcell, ik):
+    """A candidate view can be collision-free at its end and still be unreachable along the
+    straight joint path the env executes; path_contacts checks that path in the model."""
+    wc = box_workcell
+    data = wc.make_data()
+    mujoco.mj_resetDataKeyframe(wc.model, data, wc.ids.key_home)
+    q_home = data.qpos[wc.ids.sensing_qpos].copy()
+    assert ik.path_contacts(data.qpos, q_home) == []  # staying put hits nothing
+    # A configuration in collision (the arm in the table or the other arm): every path there hits.
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        bad = np.clip(q_home + rng.normal(0, 1.2, 7), ik.joint_lower, ik.joint_upper)
+        if ik.path_contacts(data.qpos, bad, steps=2):  # steps=2: the end configuration only
+            break
+    else:
+        pytest.fail("no colliding configuration found")
+    hits = ik.path_contacts(data.qpos, bad)
+    assert hits and all(isinstance(a, str) and isinstance(b, str) for a, b in hits)
+    # a small move away from home is clear
+    clear = q_home + 0.02
+    assert ik.path_contacts(data.qpos, clear) == []
+    # the model's own state is not changed by the check
+    assert np.array_equal(data.qpos[wc.ids.sensing_qpos], q_home)

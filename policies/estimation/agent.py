@@ -104,8 +104,10 @@ class ActivePoseConfig:
     evidence from two or more views; ``None`` disables the second clause), ``lost_view_deg``
     (directions within this angle of a view that lost the part are not chosen again; 0: off),
     ``max_occluded`` (a candidate whose part is more than this share hidden by the robot, ray
-    cast in the agent's model, counts as unseen; 1: no check), ``posterior``: the posterior's
-    settings.
+    cast in the agent's model, counts as unseen; 1: no check), ``check_path`` (a candidate whose
+    straight joint path from the current configuration hits something in the agent's model
+    counts as unseen: the env executes that path and stops where the arm is blocked),
+    ``posterior``: the posterior's settings.
     """
 
     K: int = 48
@@ -128,6 +130,7 @@ class ActivePoseConfig:
     stop_confident_entropy: float | None = 0.05
     lost_view_deg: float = 15.0
     max_occluded: float = 0.5
+    check_path: bool = True
     posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
@@ -154,7 +157,8 @@ class ActivePoseConfig:
         estimate is returned), candidates imagined at the best estimate and ranked by that
         imagined view's own entropy and ``p_amb``, stop on ``p_amb < tau``, no lost-view or
         occlusion handling. ``overrides`` set other fields (e.g. ``lam``)."""
-        base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0)
+        base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
+                    check_path=False)
         base.update(overrides)
         return cls(**base)
 
@@ -369,7 +373,9 @@ class NBVAgent:
 
     def _move(self, T_base_cam: NDArray, T_base_obj: NDArray | None) -> dict[str, Any]:
         T = T_base_obj if T_base_obj is not None else np.eye(4)
-        return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T), "stop": 0, "ambiguous": 0}
+        # A move means the part is not resolved yet: should the env end the episode on it (its
+        # step limit), the estimate it scores is reported as ambiguous.
+        return {"camera_pose": pose_to_vec9(T_base_cam), "object_pose": pose_to_vec9(T), "stop": 0, "ambiguous": 1}
 
     def estimate_view(self, obs: dict) -> tuple[PoseHypotheses, NDArray | None, float, float]:
         """(hypotheses, T_base_obj or None, H, p_amb) of a real observation."""
@@ -469,10 +475,16 @@ class NBVAgent:
         chosen = prev.candidates[prev.chosen] if prev.chosen is not None and prev.candidates else None
         said = "the imagined view said visible" if chosen is None or chosen.visible else \
             "the imagined view already said hidden"
+        if chosen is not None:
+            dt, dr = pose_error(rec.T_base_cam, chosen.T_base_cam)
+            if dt > 0.01 or dr > 2.0:
+                said += f"; the arm stopped {dt * 1e3:.0f} mm / {dr:.0f} deg short of it (blocked on its way)"
         rec.lost_reason = f"no valid estimate ({hyp.reason or 'invalid'}); {said}"
         if self.config.lost_view_deg > 0 and prev.T_base_obj is not None:
-            d = rec.T_base_cam[:3, 3] - (prev.T_base_obj @ self._centre)[:3]
-            self._lost_dirs.append(d / max(np.linalg.norm(d), 1e-9))
+            target = chosen.T_base_cam if chosen is not None else rec.T_base_cam
+            for T in {id(target): target, id(rec.T_base_cam): rec.T_base_cam}.values():  # the aim and where it ended
+                d = T[:3, 3] - (prev.T_base_obj @ self._centre)[:3]
+                self._lost_dirs.append(d / max(np.linalg.norm(d), 1e-9))
 
     def _barred(self, T_base_cam: NDArray, T_base_obj: NDArray) -> bool:
         """Is this view's direction within ``lost_view_deg`` of one that lost the part?"""
@@ -518,8 +530,11 @@ class NBVAgent:
         T_best = post.best
         t0 = time.perf_counter()
         preds, occl = [], []
+        q_now = self._agent_qpos(obs, T_best)
         for c in candidates:
             barred = self._barred(c.T_base_cam, T_best)
+            if cfg.check_path and not barred and self.ik.path_contacts(q_now, c.q):
+                barred = True  # the straight joint path the env executes would hit something
             occ = 0.0
             if cfg.max_occluded < 1.0 and not barred:
                 occ = self.occluded_fraction(c.q, T_best, c.T_base_cam, intrinsics)
