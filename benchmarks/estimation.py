@@ -163,20 +163,26 @@ _CACHE: dict = {}
 
 
 def _setup(obj: str, placement: str, assessor_kind: str):
-    """Per worker process: the env, the shared (memoised) estimator, one agent per method."""
+    """Per worker process: the env of the placement, and per object the shared (memoised)
+    estimator, its assessors and one agent per method (an agent does not depend on the
+    placement: sharing them across placements keeps a worker's memory to one set per part)."""
     import gymnasium as gym
 
     import activepose_envs  # noqa: F401
     from activepose_envs.objects import resolve_object
     from activepose_envs.perception import RenderCompareEstimator
 
-    key = (obj, placement, assessor_kind)
+    key = (obj, assessor_kind)
     if key not in _CACHE:
         part = resolve_object(obj)
-        env = gym.make("ActivePose/Estimation-v0", object=part, placement=placement, report_resolvable=True)
         est = MemoEstimator(RenderCompareEstimator(part))
-        _CACHE[key] = {"part": part, "env": env, "est": est, "agents": {}, "assessors": {}}
-    return _CACHE[key]
+        _CACHE[key] = {"part": part, "est": est, "agents": {}, "assessors": {}, "envs": {}}
+    ctx = _CACHE[key]
+    if placement not in ctx["envs"]:
+        ctx["envs"][placement] = gym.make("ActivePose/Estimation-v0", object=ctx["part"], placement=placement,
+                                          report_resolvable=True)
+    ctx["env"] = ctx["envs"][placement]
+    return ctx
 
 
 def _agent(ctx: dict, method: str, assessor_kind: str):
@@ -268,6 +274,17 @@ class _NoAssessor:
 _NO_ASSESS = _NoAssessor()
 
 
+def _view_error(T_base_obj, info: dict) -> list[float] | None:
+    """[mm, deg] of a view's estimate against the true pose (evaluation only: for offline study
+    of stop rules), ``None`` without an estimate."""
+    if T_base_obj is None:
+        return None
+    from activepose_envs.geometry import pose_error
+
+    dt, dr = pose_error(np.asarray(T_base_obj), np.asarray(info["privileged"]["T_base_obj"]))
+    return [round(float(dt) * 1e3, 2), round(float(dr), 2)]
+
+
 def run_trial(job: dict) -> dict:
     """All methods of one (object, placement, seed) trial, in this worker process."""
     ctx = _setup(job["object"], job["placement"], job["assessor"])
@@ -301,7 +318,7 @@ def run_trial(job: dict) -> dict:
             "sym_rot_deg": float(info["pose_error"]["sym_rot_deg"]),
             "nbv_ms": [v.timings_ms["nbv_evaluation"] for v in tr.views if "nbv_evaluation" in v.timings_ms],
             "views": [{"p_amb": v.p_amb, "H": v.entropy, "H_view": v.view_entropy, "decision": v.decision,
-                       "lost": v.lost_reason,
+                       "lost": v.lost_reason, "err": _view_error(v.T_base_obj, info),
                        "chosen": v.chosen, "n_candidates": len(v.candidates),
                        "chosen_S": (v.candidates[v.chosen].score if v.chosen is not None else None)}
                       for v in tr.views],
