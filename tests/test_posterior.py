@@ -40,10 +40,9 @@ def _posterior(part, est, **kw) -> PosePosterior:
     return PosePosterior(est, float(np.linalg.norm(part.mesh.extents)), PosteriorConfig(**kw))
 
 
+@pytest.mark.parametrize("part_setup", ["bolt_plate"], indirect=True)
 def test_two_views_each_ambiguous_alone_give_the_right_pose_through_the_posterior(part_setup):
     part, est, sampler = part_setup
-    if part.name != "bolt_plate":
-        pytest.skip("the case is built on the bolt plate")
     # The bolt plate face up, seen from two sides: each view alone leaves the estimator unsure
     # (H 0.44 and 0.30) between its 4-fold / flip alternatives, each unsure about other ones;
     # together they decide.
@@ -92,10 +91,9 @@ def test_posterior_entropy_falls_when_a_resolving_view_is_added(part_setup):
     assert np.allclose(post.best, before[0]) and post.entropy == pytest.approx(before[1]) and post.n_lost == 1
 
 
+@pytest.mark.parametrize("part_setup", ["keyed_shaft"], indirect=True)
 def test_candidate_scoring_prefers_a_view_that_separates_two_hypotheses(part_setup):
     part, est, sampler = part_setup
-    if part.name != "keyed_shaft":
-        pytest.skip("the case is built on the keyed shaft")
     from activepose_envs.geometry import axis_angle_to_matrix, make_pose
     from activepose_envs.object_scene import ObjectScene
     from activepose_envs.perception.protocol import PoseHypotheses
