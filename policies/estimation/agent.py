@@ -481,8 +481,8 @@ class NBVAgent:
                 said += f"; the arm stopped {dt * 1e3:.0f} mm / {dr:.0f} deg short of it (blocked on its way)"
         rec.lost_reason = f"no valid estimate ({hyp.reason or 'invalid'}); {said}"
         if self.config.lost_view_deg > 0 and prev.T_base_obj is not None:
-            target = chosen.T_base_cam if chosen is not None else rec.T_base_cam
-            for T in {id(target): target, id(rec.T_base_cam): rec.T_base_cam}.values():  # the aim and where it ended
+            # the aim and where the arm ended
+            for T in ([rec.T_base_cam] if chosen is None else [chosen.T_base_cam, rec.T_base_cam]):
                 d = T[:3, 3] - (prev.T_base_obj @ self._centre)[:3]
                 self._lost_dirs.append(d / max(np.linalg.norm(d), 1e-9))
 
@@ -506,11 +506,8 @@ class NBVAgent:
         if self._visibility is None:
             self._visibility = VisibilityModel(wc.model, self.part.mesh, wc.ids.object_body)
         d = self._vis_data
+        d.qpos[:] = self._place_part(d.qpos, T_base_obj)
         d.qpos[wc.ids.sensing_qpos] = q_sensing
-        T_world_obj = self.T_world_base @ T_base_obj
-        a = wc.ids.object_qpos
-        d.qpos[a: a + 3] = T_world_obj[:3, 3]
-        d.qpos[a + 3: a + 7] = matrix_to_quat_wxyz(T_world_obj[:3, :3])
         mujoco.mj_kinematics(wc.model, d)
         vis = self._visibility.compute(d, self.T_world_base @ T_base_cam, intrinsics)
         if vis.n_front == 0:
@@ -529,7 +526,7 @@ class NBVAgent:
         im = self.imagination(intrinsics)
         T_best = post.best
         t0 = time.perf_counter()
-        preds, occl = [], []
+        preds = []
         q_now = self._agent_qpos(obs, T_best)
         for c in candidates:
             barred = self._barred(c.T_base_cam, T_best)
@@ -538,7 +535,6 @@ class NBVAgent:
             occ = 0.0
             if cfg.max_occluded < 1.0 and not barred:
                 occ = self.occluded_fraction(c.q, T_best, c.T_base_cam, intrinsics)
-            occl.append(occ)
             if barred or occ > cfg.max_occluded:
                 preds.append(None)
                 continue
@@ -586,11 +582,15 @@ class NBVAgent:
 
     def _agent_qpos(self, obs: dict, T_base_obj: NDArray) -> NDArray:
         """The agent's model state: measured sensing joints, the part at its estimate."""
-        q = self._data.qpos.copy()
-        ids = self.workcell.ids
-        q[ids.sensing_qpos] = np.asarray(obs["joint_pos"], dtype=float)
+        q = self._place_part(self._data.qpos, T_base_obj)
+        q[self.workcell.ids.sensing_qpos] = np.asarray(obs["joint_pos"], dtype=float)
+        return q
+
+    def _place_part(self, qpos: NDArray, T_base_obj: NDArray) -> NDArray:
+        """A copy of ``qpos`` with the part's free joint at ``T_base_obj``."""
+        q = np.array(qpos, dtype=float)
         T_world_obj = self.T_world_base @ T_base_obj
-        a = ids.object_qpos
+        a = self.workcell.ids.object_qpos
         q[a: a + 3] = T_world_obj[:3, 3]
         q[a + 3: a + 7] = matrix_to_quat_wxyz(T_world_obj[:3, :3])
         return q
