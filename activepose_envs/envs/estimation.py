@@ -243,11 +243,7 @@ class EstimationEnv(gym.Env):
         if not rest.any:
             return False
         q = self._q_home.copy()
-        a = self.workcell.ids.object_qpos
-        q[a: a + 3] = np.asarray(T_world_obj)[:3, 3]
-        wxyz = np.zeros(4)
-        mujoco.mju_mat2Quat(wxyz, np.asarray(T_world_obj, dtype=float)[:3, :3].ravel())
-        q[a + 3: a + 7] = wxyz
+        self._set_object_qpos(q, np.asarray(T_world_obj, dtype=float))
 
         def reachable(T_world_cam: NDArray) -> bool:
             return bool(self.ik.solve(self.T_base_world @ T_world_cam, q).feasible)
@@ -257,14 +253,16 @@ class EstimationEnv(gym.Env):
                                          reachable)
         return ok
 
-    def _settle_object(self, T_world_obj: NDArray) -> None:
-        ids = self.workcell.ids
-        q = self.data.qpos
-        a = ids.object_qpos
-        q[a: a + 3] = T_world_obj[:3, 3] + [0, 0, 0.002]
+    def _set_object_qpos(self, q: NDArray, T_world_obj: NDArray, lift: float = 0.0) -> None:
+        """Write the part's free joint in ``q`` (in place) at ``T_world_obj``, ``lift`` metres up."""
+        a = self.workcell.ids.object_qpos
+        q[a: a + 3] = T_world_obj[:3, 3] + [0, 0, lift]
         wxyz = np.zeros(4)
         mujoco.mju_mat2Quat(wxyz, T_world_obj[:3, :3].ravel())
         q[a + 3: a + 7] = wxyz
+
+    def _settle_object(self, T_world_obj: NDArray) -> None:
+        self._set_object_qpos(self.data.qpos, T_world_obj, lift=0.002)
         self.data.qvel[:] = 0
         mujoco.mj_forward(self.model, self.data)
         for _ in range(400):  # 0.8 s: the part comes to rest on its collision pieces
