@@ -53,6 +53,8 @@ import mujoco  # noqa: E402  (after MUJOCO_GL is set)
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
+from .camera import CameraIntrinsics, camera_intrinsics, mujoco_camera_fields  # noqa: E402
+
 
 @dataclass(frozen=True)
 class RenderOptions:
@@ -103,7 +105,9 @@ class Renderer:
     """Offscreen renderer for a compiled model.
 
     ``render(data, camera, width, height, rgb=True, depth=True, segmentation=False)`` renders
-    a named or indexed camera at any resolution up to the model's offscreen buffer.
+    a named or indexed camera at any resolution up to the model's offscreen buffer
+    (``<visual><global offwidth offheight>``); ``intrinsics=`` renders it with given pinhole
+    intrinsics instead of the camera's own frustum sampled at that size.
     """
 
     def __init__(self, model: mujoco.MjModel, options: RenderOptions = RenderOptions(), max_geom: int = 2000):
@@ -155,17 +159,29 @@ class Renderer:
         rgb: bool = True,
         depth: bool = True,
         segmentation: bool = False,
+        intrinsics: CameraIntrinsics | None = None,
     ) -> Frame:
-        """Render one camera. Depth is z along the optical axis in metres (0 where nothing)."""
+        """Render one camera. Depth is z along the optical axis in metres (0 where nothing).
+
+        ``intrinsics`` (of a ``width x height`` image): render the camera's pose with these
+        pinhole intrinsics (e.g. :func:`activepose_envs.camera.d435_intrinsics` of a 16:9
+        mode from a camera modelled at 640x480). Without it, or when they equal the camera's
+        own at this size, the camera's frustum is used as it is in the model.
+        """
         if self._closed:
             raise RuntimeError("render() called after close()")
         if width > self._max_w or height > self._max_h or width < 1 or height < 1:
             raise ValueError(
-                f"image size {width}x{height} must be within the offscreen buffer {self._max_w}x{self._max_h}"
+                f"image size {width}x{height} must be within the offscreen buffer {self._max_w}x{self._max_h} "
+                "(the model's <visual><global offwidth/offheight>; build the model with a larger buffer)"
             )
+        if intrinsics is not None and (intrinsics.width, intrinsics.height) != (width, height):
+            raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height} images, "
+                             f"not the requested {width}x{height}")
         self._gl.make_current()
-        self._cam.fixedcamid = self._camera_id(camera)
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        cid = self._camera_id(camera)
+        self._cam.fixedcamid = cid
+        self._update_scene(data, cid, width, height, intrinsics)
         rect = mujoco.MjrRect(0, 0, width, height)
         out = Frame()
         depth_raw = np.empty((height, width), dtype=np.float32) if depth else None
@@ -189,6 +205,22 @@ class Renderer:
         if depth:
             out.depth = self._linearise(depth_raw[::-1])
         return out
+
+    def _update_scene(self, data: mujoco.MjData, cid: int, width: int, height: int,
+                      intrinsics: CameraIntrinsics | None) -> None:
+        m = self.model
+        own = intrinsics is None or camera_intrinsics(m, cid, width, height).matches(intrinsics)
+        if own:
+            mujoco.mjv_updateScene(m, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            return
+        # The frustum is read from the model while the scene is updated: swap the camera's
+        # sensor and intrinsics for the requested ones, then restore them.
+        saved = (m.cam_sensorsize[cid].copy(), m.cam_intrinsic[cid].copy())
+        try:
+            m.cam_sensorsize[cid], m.cam_intrinsic[cid] = mujoco_camera_fields(intrinsics)
+            mujoco.mjv_updateScene(m, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        finally:
+            m.cam_sensorsize[cid], m.cam_intrinsic[cid] = saved
 
     def _linearise(self, zbuf: NDArray[np.float32]) -> NDArray[np.float32]:
         # Reverse-Z perspective (mjDEPTH_ZEROFAR): z_ndc = 0 at the far plane.

@@ -17,7 +17,7 @@ keyframe ``home`` holds both arms and the object.
 from __future__ import annotations
 
 import pathlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import mujoco
@@ -26,7 +26,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from . import assets
-from .camera import D435_COLOR_640x480, D435_SENSOR_SIZE, CameraIntrinsics, camera_intrinsics
+from .camera import D435_COLOR_640x480, D435_SENSOR_SIZE, CameraIntrinsics, camera_intrinsics, d435_intrinsics
 from .geometry import R_MJCAM_CVCAM, make_pose, matrix_to_quat_wxyz
 from .object_scene import KEY_LIGHT_HEIGHT
 
@@ -63,9 +63,19 @@ class WorkcellConfig:
     world_cam_target: tuple[float, float, float] = (0.08, 0.0, 0.0)
     world_intrinsics: CameraIntrinsics = D435_COLOR_640x480
     timestep: float = 0.002
+    #: Smallest offscreen buffer (width, height); the model's buffer also covers both cameras'
+    #: configured sizes. Images up to this size can be rendered.
     offscreen_size: tuple[int, int] = (640, 480)
     shadows: bool = False
     msaa_samples: int = 0
+
+    def with_offscreen_at_least(self, *sizes: tuple[int, int]) -> "WorkcellConfig":
+        """This config with an offscreen buffer that holds every ``(width, height)`` in ``sizes``."""
+        w = max([self.offscreen_size[0], *(s[0] for s in sizes)])
+        h = max([self.offscreen_size[1], *(s[1] for s in sizes)])
+        if (w, h) == tuple(self.offscreen_size):
+            return self
+        return replace(self, offscreen_size=(int(w), int(h)))
 
 
 @dataclass
@@ -129,6 +139,25 @@ class Workcell:
     def world_intrinsics(self, width: int | None = None, height: int | None = None) -> CameraIntrinsics:
         c = self.config.world_intrinsics
         return camera_intrinsics(self.model, self.ids.world_cam, width or c.width, height or c.height)
+
+    def image_intrinsics(self, camera: str, width: int, height: int) -> CameraIntrinsics:
+        """Intrinsics of a ``width x height`` image of the ``"wrist"`` or ``"world"`` camera.
+
+        A camera configured as the D435 (:data:`~activepose_envs.camera.D435_COLOR_640x480`,
+        the default) gets the D435 mode of that size (:func:`~activepose_envs.camera.d435_intrinsics`:
+        the 640x480 frustum at 4:3 and other aspect ratios, the wider 16:9 colour modes up to
+        1280x720); any other configured camera its own frustum sampled at that size. Render
+        such an image with ``Renderer.render(..., intrinsics=K)``.
+        """
+        if camera not in ("wrist", "world"):
+            raise ValueError(f"camera must be 'wrist' or 'world', got {camera!r}")
+        configured = self.config.wrist_intrinsics if camera == "wrist" else self.config.world_intrinsics
+        cam_id = self.ids.wrist_cam if camera == "wrist" else self.ids.world_cam
+        sampled = camera_intrinsics(self.model, cam_id, width, height)
+        if configured != D435_COLOR_640x480:
+            return sampled
+        mode = d435_intrinsics(width, height)
+        return sampled if sampled.matches(mode) else mode
 
 
 def _yaw_quat(yaw: float) -> list[float]:
@@ -224,8 +253,10 @@ def build_spec(
     spec.option.impratio = 10.0
     spec.option.timestep = config.timestep
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    spec.visual.global_.offwidth = max(config.offscreen_size[0], config.wrist_intrinsics.width)
-    spec.visual.global_.offheight = max(config.offscreen_size[1], config.wrist_intrinsics.height)
+    spec.visual.global_.offwidth = max(config.offscreen_size[0], config.wrist_intrinsics.width,
+                                       config.world_intrinsics.width)
+    spec.visual.global_.offheight = max(config.offscreen_size[1], config.wrist_intrinsics.height,
+                                        config.world_intrinsics.height)
     spec.visual.quality.shadowsize = 2048 if config.shadows else 0
     spec.visual.quality.offsamples = config.msaa_samples
     spec.visual.headlight.ambient = [0.25, 0.25, 0.25]

@@ -11,6 +11,12 @@ camera starts at a view of it. Each step the agent sends
 * ``ambiguous`` (0/1, optional, default 0): with ``stop``, the agent reports that its
   estimate is ambiguous (it could not resolve the part's symmetry).
 
+Observations: the wrist camera's ``rgb``, ``depth`` (metres, D435 noise unless
+``noise=False``) and object ``mask`` at ``image_size`` = (width, height) (default 640x480;
+any size up to the D435's 1280x720 mode, checked at construction), its ``intrinsics`` (3x3,
+the D435 mode of that size: :func:`activepose_envs.camera.d435_intrinsics`, e.g. 615.6 px
+at 640x480, 923.4 px at 1280x720), ``camera_pose``, ``joint_pos`` and ``nbv_remaining``.
+
 A move is IK-checked (:class:`~activepose_envs.kinematics.CameraIK`): a feasible target is
 executed by simulating the arm along a minimum-jerk joint trajectory; an infeasible one
 leaves the arm where it is and is reported in ``info["ik"]``. Only executed moves count
@@ -42,7 +48,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from ..camera import CameraIntrinsics
+from ..camera import CameraIntrinsics, validate_image_size
 from ..depth_noise import D435NoiseConfig, apply_d435_noise
 from ..geometry import invert, make_pose, pose_error, pose_to_vec9, symmetric_pose_error, vec9_to_pose
 from ..kinematics import CameraIK, IKConfig, IKResult
@@ -95,6 +101,7 @@ class EstimationEnv(gym.Env):
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        width, height = validate_image_size(image_size)
         if not isinstance(nbv_budget, (int, np.integer)) or nbv_budget < 0:
             raise ValueError(f"nbv_budget must be a non-negative integer, got {nbv_budget!r}")
         self._init_kwargs = dict(
@@ -119,14 +126,16 @@ class EstimationEnv(gym.Env):
         self.noise_config = noise_config or D435NoiseConfig()
         self.move_cost = float(move_cost)
         self.max_steps = int(max_steps) if max_steps is not None else 2 * self.nbv_budget + 2
-        self.width, self.height = int(image_size[0]), int(image_size[1])
+        self.width, self.height = width, height
 
-        cfg = workcell_config or WorkcellConfig()
+        cfg = (workcell_config or WorkcellConfig()).with_offscreen_at_least((width, height))
         self.workcell: Workcell = self._compile_workcell(cfg)
         self.model = self.workcell.model
         self.data = self.workcell.make_data()
         self.ik = CameraIK(self.workcell, ik_config or IKConfig())
-        self.intrinsics: CameraIntrinsics = self.workcell.wrist_intrinsics(self.width, self.height)
+        #: Intrinsics of the wrist images (the D435 mode of ``image_size``, see
+        #: :meth:`Workcell.image_intrinsics`).
+        self.intrinsics: CameraIntrinsics = self.workcell.image_intrinsics("wrist", width, height)
         self.stable_poses = StablePoses.of(self.part.mesh)
         self.T_world_base = self.workcell.T_world_base("sensing")
         self.T_base_world = invert(self.T_world_base)
@@ -196,7 +205,7 @@ class EstimationEnv(gym.Env):
 
     def _observe(self) -> dict[str, NDArray]:
         f = self.renderer.render(self.data, self.workcell.ids.wrist_cam, self.width, self.height,
-                                 rgb=True, depth=True, segmentation=True)
+                                 rgb=True, depth=True, segmentation=True, intrinsics=self.intrinsics)
         depth = f.depth
         if self.noise:
             depth = apply_d435_noise(depth, self.intrinsics.fx, self._noise_rng, self.noise_config)

@@ -59,6 +59,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from ..assembly_tracker import BasinConfig, HandoverTracker
+from ..camera import validate_image_size
 from ..geometry import axis_angle_to_matrix, invert, make_pose, mujoco_cam_to_opencv, pose_to_vec9, vec9_to_pose
 from ..grasp import HAND_TO_TCP
 from ..insertion import (SOCKET_CENTRE_HEIGHT, ContactConfig, SeatTolerance, SocketFixture, add_socket,
@@ -165,6 +166,8 @@ class PegInHoleEnv(EstimationEnv):
     def __init__(self, placement: str | Any = "lying", tracker_camera: str = "wrist",
                  config: PegInHoleConfig | None = None, tracker_noise: TrackerNoise | None = None,
                  workcell_config: WorkcellConfig | None = None, **kwargs):
+        if "image_size" in kwargs:  # checked before the socket is built (EstimationEnv checks it again)
+            validate_image_size(kwargs["image_size"])
         if tracker_camera not in ("wrist", "world"):
             raise ValueError(f"tracker_camera must be 'wrist' or 'world', got {tracker_camera!r}")
         if "object" in kwargs and kwargs["object"] != "peg":

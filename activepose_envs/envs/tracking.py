@@ -14,7 +14,9 @@ sensing arm moves its wrist camera to keep the part in view.
 * Observation (LeRobot conventions): ``agent_pos`` (9,) = ``T_base_e`` as xyz + R6D;
   ``environment_state`` (10,) = the tracker's ``T_base_obj`` (paper Eq. 3,
   ``T_base_e @ T_e_c @ T_c_obj``) as xyz + R6D plus its validity flag (the last valid pose
-  is held while invalid); with ``obs_type="pixels_state"`` also ``pixels = {"wrist": HxWx3}``.
+  is held while invalid); with ``obs_type="pixels_state"`` also ``pixels = {"wrist": HxWx3}``
+  at ``image_size`` (``TrackingConfig.image_size``, default 224x224, up to 1280x720; its
+  intrinsics are ``env.wrist_K_small``, the D435 mode of that size).
 * Tracker (``tracker=``): ``"fast"`` (default; used by the benchmarks) = the true pose plus
   Gaussian noise calibrated to our estimator's tracking error, valid only when enough of
   the part is visible (:mod:`activepose_envs.visibility`). ``"estimator"`` = our CAD-based
@@ -35,7 +37,7 @@ sensing arm moves its wrist camera to keep the part in view.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import gymnasium as gym
@@ -44,6 +46,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from ..camera import validate_image_size
 from ..geometry import (axis_angle_to_matrix, invert, look_at, make_pose, mujoco_cam_to_opencv, pose_to_vec9,
                         vec9_to_pose)
 from ..grasp import HAND_TO_TCP, grasp_for
@@ -80,7 +83,7 @@ class TrackingConfig:
     control_hz: float = 10.0
     max_invalid: int = 10
     min_visible_fraction: float = 0.3
-    image_size: tuple[int, int] = (224, 224)
+    image_size: tuple[int, int] = (224, 224)  # (width, height) of obs["pixels"]["wrist"], up to 1280x720
     estimator_image_size: tuple[int, int] = (320, 240)  # depth + mask render for tracker="estimator"
     sensing_max_velocity: float = 2.0  # rad/s per joint (Panda: 2.175-2.61)
     ik_iterations: int = 3
@@ -108,7 +111,13 @@ class TrackingEnv(gym.Env):
         tracker_noise: TrackerNoise | None = None,
         workcell_config: WorkcellConfig | None = None,
         bounds: MotionBounds | None = None,
+        image_size: tuple[int, int] | None = None,
     ):
+        config = config or TrackingConfig()
+        if image_size is not None:  # shorthand for config=TrackingConfig(image_size=...)
+            config = replace(config, image_size=validate_image_size(image_size))
+        image_wh = validate_image_size(config.image_size, "TrackingConfig.image_size")
+        est_wh = validate_image_size(config.estimator_image_size, "TrackingConfig.estimator_image_size")
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; choose one of {SCENARIOS}")
         if obs_type not in ("state", "pixels_state"):
@@ -126,18 +135,20 @@ class TrackingEnv(gym.Env):
                                  tracker=tracker, tracker_camera=tracker_camera, noise=noise, units=units,
                                  config=config, tracker_noise=tracker_noise, workcell_config=workcell_config,
                                  bounds=bounds)
+        # (``image_size`` is folded into ``config`` above, so pickling rebuilds the same env.)
         self.scenario = scenario
         self.obs_type = obs_type
         self.render_mode = render_mode
         self.tracker = tracker
         self.tracker_camera = tracker_camera
         self.noise = bool(noise)
-        self.config = config or TrackingConfig()
+        self.config = config
         self.tracker_noise = tracker_noise or TrackerNoise()
         self.bounds = bounds or MotionBounds()
         self.part: Part = resolve_object(object, units=units)
         self.grasp = grasp_for(self.part.mesh)
-        self.workcell: Workcell = compile_workcell(self.part.mesh, self.part.collision, workcell_config or WorkcellConfig())
+        wc_cfg = (workcell_config or WorkcellConfig()).with_offscreen_at_least(image_wh, est_wh)
+        self.workcell: Workcell = compile_workcell(self.part.mesh, self.part.collision, wc_cfg)
         self.model = self.workcell.model
         self.data = self.workcell.make_data()
         ids = self.workcell.ids
@@ -151,8 +162,9 @@ class TrackingEnv(gym.Env):
         self.visibility = VisibilityModel(self.model, self.part.mesh, ids.object_body, VisibilityConfig())
         self.wrist_K_full = self.workcell.wrist_intrinsics()
         self.world_K = self.workcell.world_intrinsics()
-        W, H = self.config.image_size
-        self.wrist_K_small = self.workcell.wrist_intrinsics(W, H)
+        W, H = image_wh
+        #: Intrinsics of ``obs["pixels"]["wrist"]`` (the D435 mode of ``config.image_size``).
+        self.wrist_K_small = self.workcell.image_intrinsics("wrist", W, H)
         self._renderer: Renderer | None = None
         self._estimator = None
         self.dt = 1.0 / self.config.control_hz
@@ -340,8 +352,8 @@ class TrackingEnv(gym.Env):
 
         W, H = self.config.estimator_image_size
         cam = self.ids.wrist_cam if self.tracker_camera == "wrist" else self.ids.world_cam
-        K = self.workcell.wrist_intrinsics(W, H) if self.tracker_camera == "wrist" else self.workcell.world_intrinsics(W, H)
-        f = self.renderer.render(self.data, cam, W, H, rgb=False, depth=True, segmentation=True)
+        K = self.workcell.image_intrinsics(self.tracker_camera, W, H)
+        f = self.renderer.render(self.data, cam, W, H, rgb=False, depth=True, segmentation=True, intrinsics=K)
         depth = apply_d435_noise(f.depth, K.fx, self._rng) if self.noise else f.depth
         mask = mask_from_segmentation(f.segmentation, self.ids.object_geoms)
         T_co_prev = invert(T_wc) @ self.T_world_base @ self._last_pose
@@ -389,7 +401,7 @@ class TrackingEnv(gym.Env):
         if self.obs_type == "pixels_state":
             K = self.wrist_K_small
             obs["pixels"] = {"wrist": self.renderer.render(self.data, self.ids.wrist_cam, K.width, K.height,
-                                                           rgb=True, depth=False).rgb}
+                                                           rgb=True, depth=False, intrinsics=K).rgb}
         return obs
 
     # ------------------------------------------------------------------ gym API
