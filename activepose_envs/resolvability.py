@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pathlib
 import time
 from dataclasses import asdict, dataclass
@@ -44,11 +43,11 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .cache import cache_dir, load_or_build, write_atomic, write_npz
 from .camera import D435_COLOR_640x480, CameraIntrinsics
 from .depth_noise import depth_rms_error_m
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .objects import Part
-from .objects.collision import cache_dir
 
 
 @dataclass(frozen=True)
@@ -152,18 +151,10 @@ def part_symmetries(part: Part, config: ResolvabilityConfig = ResolvabilityConfi
         keep = [T for T in S if _rotation_angle_deg(T[:3, :3]) > 1e-3]
         return np.stack(keep) if keep else np.zeros((0, 4, 4))
     key = hashlib.sha1(f"{config.near_symmetry_tol}-{config.near_symmetry_min_deg}-v1".encode()).hexdigest()[:12]
-    path = cache_dir() / "resolvability" / f"{part.content_hash[:16]}-symmetries-{key}.npy"
-    if path.is_file():
-        try:
-            return np.load(path)
-        except (OSError, ValueError):
-            path.unlink(missing_ok=True)  # a damaged entry is rebuilt
-    S = near_symmetries(part.mesh, config.near_symmetry_tol, config.near_symmetry_min_deg)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
-    np.save(tmp, S)
-    os.replace(tmp, path)
-    return S
+    path = cache_dir("resolvability", f"{part.content_hash[:16]}-symmetries-{key}.npy")
+    return load_or_build(path, lambda p: np.load(p, allow_pickle=False),
+                         lambda: near_symmetries(part.mesh, config.near_symmetry_tol, config.near_symmetry_min_deg),
+                         lambda p, S: write_atomic(p, lambda f: np.save(f, S)))
 
 
 @dataclass
@@ -216,7 +207,7 @@ def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: N
 
 def _cache_path(part: Part, T_rest: NDArray, config: ResolvabilityConfig) -> pathlib.Path:
     key = hashlib.sha1(json.dumps(asdict(config), sort_keys=True).encode() + np.round(T_rest, 6).tobytes())
-    return cache_dir() / "resolvability" / f"{part.content_hash[:16]}-{key.hexdigest()[:16]}.npz"
+    return cache_dir("resolvability", f"{part.content_hash[:16]}-{key.hexdigest()[:16]}.npz")
 
 
 def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig = ResolvabilityConfig(),
@@ -224,14 +215,22 @@ def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig 
                        ) -> RestResolvability:
     """Which directions resolve ``part`` resting as ``T_rest`` (world <- part, lowest point on
     z = 0); cached on disk by part, resting pose and config."""
-    path = _cache_path(part, T_rest, config)
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                return RestResolvability(z["directions"], z["resolves"].astype(bool), z["min_pixels"],
-                                         int(z["n_symmetries"]))
-        except (OSError, ValueError, KeyError):
-            path.unlink(missing_ok=True)  # a damaged entry is rebuilt
+    return load_or_build(_cache_path(part, T_rest, config), _read_rest,
+                         lambda: _compute_rest(part, T_rest, config, symmetries, intrinsics), _write_rest)
+
+
+def _read_rest(path: pathlib.Path) -> RestResolvability:
+    with np.load(path) as z:
+        return RestResolvability(z["directions"], z["resolves"].astype(bool), z["min_pixels"], int(z["n_symmetries"]))
+
+
+def _write_rest(path: pathlib.Path, out: RestResolvability) -> None:
+    write_npz(path, directions=out.directions, resolves=out.resolves, min_pixels=out.min_pixels,
+              n_symmetries=out.n_symmetries)
+
+
+def _compute_rest(part: Part, T_rest: NDArray, config: ResolvabilityConfig, symmetries: NDArray | None,
+                  intrinsics: CameraIntrinsics) -> RestResolvability:
     from .object_scene import ObjectScene, ObjectSceneConfig
 
     S = part_symmetries(part, config) if symmetries is None else np.asarray(symmetries, dtype=float)
@@ -248,13 +247,7 @@ def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig 
                 resolves[k], min_px[k] = view_resolves(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics, config)
         finally:
             scene.close()
-    out = RestResolvability(dirs, resolves, min_px, len(S))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, directions=out.directions, resolves=out.resolves, min_pixels=out.min_pixels,
-             n_symmetries=out.n_symmetries)
-    os.replace(tmp, path)
-    return out
+    return RestResolvability(dirs, resolves, min_px, len(S))
 
 
 def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_rest: NDArray, centre_obj: NDArray,

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -35,6 +33,7 @@ import trimesh
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
+from .. import cache as _cache
 from .part import mesh_content_hash
 
 #: Meshes whose volume is at least this fraction of their convex hull's are
@@ -275,9 +274,8 @@ def polytopes_to_meshes(
 
 def cache_dir() -> Path:
     """The root cache directory (``$ACTIVEPOSE_CACHE_DIR`` or
-    ``~/.cache/activepose_gym``)."""
-    root = os.environ.get("ACTIVEPOSE_CACHE_DIR") or "~/.cache/activepose_gym"
-    return Path(root).expanduser()
+    ``~/.cache/activepose_gym``; :func:`activepose_envs.cache.cache_dir`)."""
+    return _cache.cache_dir()
 
 
 def _coacd_version() -> str:
@@ -371,18 +369,15 @@ def _cache_path(mesh_hash: str, params: dict) -> Path:
     return cache_dir() / "collision" / f"{key}.npz"
 
 
-def _load_cached(path: Path) -> tuple[trimesh.Trimesh, ...] | None:
-    try:
-        with np.load(path) as data:
-            count = int(data["count"])
-            pieces = tuple(
-                trimesh.Trimesh(data[f"v{i}"], data[f"f{i}"], process=False)
-                for i in range(count)
-            )
-        validate_pieces(pieces)
-        return pieces
-    except Exception:
-        return None  # missing, partial or stale: recompute
+def _load_cached(path: Path) -> tuple[trimesh.Trimesh, ...]:
+    with np.load(path) as data:
+        count = int(data["count"])
+        pieces = tuple(
+            trimesh.Trimesh(data[f"v{i}"], data[f"f{i}"], process=False)
+            for i in range(count)
+        )
+    validate_pieces(pieces)  # ValueError: a damaged entry, rebuilt
+    return pieces
 
 
 def _store_cached(path: Path, pieces: Sequence[trimesh.Trimesh]) -> None:
@@ -390,19 +385,7 @@ def _store_cached(path: Path, pieces: Sequence[trimesh.Trimesh]) -> None:
     for i, piece in enumerate(pieces):
         arrays[f"v{i}"] = np.asarray(piece.vertices, dtype=np.float64)
         arrays[f"f{i}"] = np.asarray(piece.faces, dtype=np.int64)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except OSError as exc:
-        warnings.warn(
-            f"could not write the collision cache {path}: {exc}; set "
-            "ACTIVEPOSE_CACHE_DIR to a writable directory to avoid recomputing",
-            RuntimeWarning,
-            stacklevel=3,
-        )
+    _cache.write_npz(path, **arrays)
 
 
 def convex_decomposition(
@@ -455,12 +438,15 @@ def convex_decomposition(
         "threshold": float(threshold),
         "seed": int(seed),
     }
-    path = _cache_path(mesh_content_hash(mesh), params)
-    if use_cache:
-        cached = _load_cached(path)
-        if cached is not None:
-            return cached
+    if not use_cache:
+        return _decompose(mesh, max_pieces, threshold, seed)
+    # decomposed once across concurrent processes (activepose_envs.cache.load_or_build)
+    return _cache.load_or_build(_cache_path(mesh_content_hash(mesh), params), _load_cached,
+                                lambda: _decompose(mesh, max_pieces, threshold, seed), _store_cached)
 
+
+def _decompose(mesh: trimesh.Trimesh, max_pieces: int, threshold: float, seed: int) -> tuple[trimesh.Trimesh, ...]:
+    """CoACD's pieces of ``mesh``, validated (the hull if CoACD gives none), warning on a low coverage."""
     pieces = tuple(_run_coacd(mesh, max_pieces, threshold, seed))
     if not pieces:  # CoACD failed: fall back to the hull rather than nothing
         warnings.warn(
@@ -481,6 +467,4 @@ def convex_decomposition(
             RuntimeWarning,
             stacklevel=2,
         )
-    if use_cache:
-        _store_cached(path, pieces)
     return pieces

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import time
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from ..cache import cache_dir, load_or_build, write_npz, write_text
 from ..camera import D435_COLOR_640x480, CameraIntrinsics
 from ..depth_noise import D435NoiseConfig
 from ..geometry import invert, look_at, make_pose
@@ -127,7 +127,7 @@ class CanonicalViews:
 
 
 def cache_root() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("ACTIVEPOSE_CACHE_DIR", pathlib.Path.home() / ".cache" / "activepose_gym")) / "canonical"
+    return cache_dir("canonical")
 
 
 def cache_key(part: Part, config: CanonicalConfig, estimator_digest: str) -> str:
@@ -168,13 +168,16 @@ def estimator_digest(estimator: PoseEstimator | None) -> str:
 
 def canonical_views(part: Part, estimator: PoseEstimator, config: CanonicalConfig = CanonicalConfig(),
                     use_cache: bool = True) -> CanonicalViews:
-    """Compute (or load from the cache) the canonical views of ``part``."""
+    """Compute (or load from the cache) the canonical views of ``part``: computed once across
+    concurrent processes (:func:`activepose_envs.cache.load_or_build`)."""
     key = cache_key(part, config, estimator_digest(estimator))
     d = cache_root() / key
-    if use_cache:
-        loaded = _load(d, part, config, key)
-        if loaded is not None:
-            return loaded
+    return load_or_build(d / "views.npz", lambda _: _load(d, part, config, key),
+                         lambda: _compute(part, estimator, config, key, d), lambda _, cv: _save(cv), use_cache=use_cache)
+
+
+def _compute(part: Part, estimator: PoseEstimator, config: CanonicalConfig, key: str, d: pathlib.Path
+             ) -> CanonicalViews:
     t0 = time.perf_counter()
     stable = StablePoses.of(part.mesh)
     if not 0 <= config.stable_index < len(stable.probs):
@@ -217,25 +220,20 @@ def canonical_views(part: Part, estimator: PoseEstimator, config: CanonicalConfi
 
 def _save(cv: CanonicalViews) -> None:
     d = cv.cache_dir
-    tmp = d / "views.npz.tmp"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, T_rest=cv.T_rest, directions=cv.directions, T_cam_obj=cv.T_cam_obj,
-                            entropies=cv.entropies, crops=cv.crops, U=cv.U, A=cv.A)
-    os.replace(tmp, d / "views.npz")
-    (d / "meta.json").write_text(json.dumps({"part": cv.part_name, "key": cv.key, "compute_s": cv.compute_s,
-                                             "config": dataclasses.asdict(cv.config)}, default=str, indent=1))
+    # meta.json first: views.npz, whose presence makes the entry, is the last file written
+    write_text(d / "meta.json", json.dumps({"part": cv.part_name, "key": cv.key, "compute_s": cv.compute_s,
+                                            "config": dataclasses.asdict(cv.config)}, default=str, indent=1))
+    write_npz(d / "views.npz", compressed=True, T_rest=cv.T_rest, directions=cv.directions, T_cam_obj=cv.T_cam_obj,
+              entropies=cv.entropies, crops=cv.crops, U=cv.U, A=cv.A)
 
 
 def _load(d: pathlib.Path, part: Part, config: CanonicalConfig, key: str) -> CanonicalViews | None:
     f = d / "views.npz"
     if not f.is_file():
         return None
-    try:
-        z = np.load(f)
+    with np.load(f) as z:
         cv = CanonicalViews(part.name, key, config, z["T_rest"], z["directions"], z["T_cam_obj"], z["entropies"],
                             z["crops"], z["U"], z["A"], d, 0.0, True)
-    except (OSError, KeyError, ValueError):
-        return None  # a damaged cache entry is recomputed
     if len(cv.entropies) != config.K:
         return None
     return cv

@@ -146,7 +146,7 @@ class EstimatorConfig:
     Tracking: ``track_iters`` (8) ICP iterations from ``track_start_frac`` (0.2);
     invalid when ``visible_fraction < track_min_visible`` (0.35), ``fitness <
     track_min_fitness`` (0.6), fewer than ``track_min_mask_px`` valid mask pixels (50 at
-    640x480, scaled by image area, at least ``min_valid_px``), or a jump beyond
+    640x480 with fx = fy = 615.6 px, scaled by ``fx * fy``, at least ``min_valid_px``), or a jump beyond
     ``track_max_jump_frac`` (0.5 diameters) or ``track_max_jump_deg`` (45 deg).
 
     ``threads``: worker threads for the kernels (2).  ``model``: per-part
@@ -578,8 +578,9 @@ class RenderCompareEstimator:
         t0 = time.perf_counter()
         prev = validate_pose_matrix(previous_pose, "previous_pose")
         prep = self._prepare(obs)
-        H, W = obs.depth.shape
-        min_px = max(cfg.min_valid_px, int(round(cfg.track_min_mask_px * (H * W) / (640 * 480))))
+        # A part's pixel area scales with fx * fy (the image area at 4:3 sizes, less at 16:9 ones).
+        K = obs.intrinsics
+        min_px = max(cfg.min_valid_px, int(round(cfg.track_min_mask_px * (K.fx * K.fy) / 615.6 ** 2)))
         if isinstance(prep, str):
             return TrackResult(prev.copy(), False, 0.0, 0.0, prep, {"total": (time.perf_counter() - t0) * 1e3})
         if prep.n_valid < min_px:

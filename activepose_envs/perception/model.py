@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pathlib
-import tempfile
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,6 +33,8 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
+
+from ..cache import cache_dir, load_or_build, write_npz
 
 #: Bump when the content of a ModelData changes for the same parameters.
 MODEL_FORMAT_VERSION = 2
@@ -211,50 +211,32 @@ _MEMORY: dict[str, ModelData] = {}
 
 def estimator_cache_dir() -> pathlib.Path:
     """``$ACTIVEPOSE_CACHE_DIR/estimator`` (default ``~/.cache/activepose_gym/estimator``)."""
-    root = os.environ.get("ACTIVEPOSE_CACHE_DIR") or "~/.cache/activepose_gym"
-    return pathlib.Path(root).expanduser() / "estimator"
+    return cache_dir("estimator")
 
 
 def _save(path: pathlib.Path, data: ModelData) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        os.close(fd)
-        arrays = {k: v for k, v in data.__dict__.items() if isinstance(v, np.ndarray) and k != "grid_points"
-                  and k != "grid_normals"}
-        scalars = {"voxel": data.voxel, "diameter": data.diameter, "two_sided": data.two_sided}
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, scalars=json.dumps(scalars), **arrays)
-        os.replace(tmp, path)
-    except OSError:
-        try:
-            os.unlink(tmp)  # type: ignore[possibly-undefined]
-        except (OSError, UnboundLocalError):
-            pass
+    arrays = {k: v for k, v in data.__dict__.items() if isinstance(v, np.ndarray) and k != "grid_points"
+              and k != "grid_normals"}
+    scalars = {"voxel": data.voxel, "diameter": data.diameter, "two_sided": data.two_sided}
+    write_npz(path, compressed=True, scalars=np.array(json.dumps(scalars)), **arrays)
 
 
-def _load(path: pathlib.Path) -> ModelData | None:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            scalars = json.loads(str(z["scalars"]))
-            arrays = {k: z[k] for k in z.files if k != "scalars"}
-        return ModelData(grid_points=arrays["points"], grid_normals=arrays["normals"], **arrays,
-                         voxel=float(scalars["voxel"]), diameter=float(scalars["diameter"]),
-                         two_sided=bool(scalars["two_sided"]))
-    except (OSError, KeyError, ValueError, TypeError):
-        return None
+def _load(path: pathlib.Path) -> ModelData:
+    with np.load(path, allow_pickle=False) as z:
+        scalars = json.loads(str(z["scalars"]))
+        arrays = {k: z[k] for k in z.files if k != "scalars"}
+    return ModelData(grid_points=arrays["points"], grid_normals=arrays["normals"], **arrays,
+                     voxel=float(scalars["voxel"]), diameter=float(scalars["diameter"]),
+                     two_sided=bool(scalars["two_sided"]))
 
 
 def model_data_for(mesh: trimesh.Trimesh, content_hash: str, params: ModelParams = ModelParams()) -> ModelData:
-    """The :class:`ModelData` of ``mesh``, from memory, disk, or built (then stored)."""
+    """The :class:`ModelData` of ``mesh``, from memory, disk, or built once (then stored;
+    :func:`activepose_envs.cache.load_or_build`)."""
     key = f"{content_hash[:24]}-{params.digest()}"
     if key in _MEMORY:
         return _MEMORY[key]
-    path = estimator_cache_dir() / f"{key}.npz"
-    data = _load(path) if path.exists() else None
-    if data is None:
-        data = build_model_data(mesh, params)
-        _save(path, data)
+    data = load_or_build(estimator_cache_dir() / f"{key}.npz", _load, lambda: build_model_data(mesh, params), _save)
     for v in data.__dict__.values():
         if isinstance(v, np.ndarray):
             v.setflags(write=False)

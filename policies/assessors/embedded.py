@@ -91,6 +91,8 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from activepose_envs.cache import cache_dir, load_entry, load_or_build, write_npz
+
 from .logistic import _balanced_weights, _fit_logreg, _platt, _platt_targets, _sigmoid
 from .polar_cnn import PolarCNN, PolarCNNConfig, train_polar_cnn
 from .view_state import STATE_COLUMNS, ViewStateModel, empty_states, fit_view_state
@@ -557,24 +559,26 @@ class EmbeddedAssessor:
 
     # -- persistence
     def save(self, path: pathlib.Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, mean=self.mean, scale=self.scale, coef=self.coef, platt=np.array(self.platt),
-                     constant=np.array(np.nan if self.constant is None else self.constant),
-                     columns=np.array([-1] if self.columns is None else self.columns),
-                     info=np.array(json.dumps(self.info, default=str)), version=np.array(CACHE_VERSION),
-                     cnn_weight=np.array(self.cnn_weight),
-                     cnn_config=np.array(json.dumps(None if self.cnn is None else dataclasses.asdict(self.cnn.config))),
-                     state_weight=np.array(self.state_weight),
-                     **({} if self.cnn is None else {f"cnn/{k}": v for k, v in self.cnn.state_arrays().items()}),
-                     **({} if self.state is None else {f"state/{k}": v for k, v in self.state.arrays().items()}))
-        os.replace(tmp, path)
+        """Write the model to ``path`` (atomically: :func:`activepose_envs.cache.write_npz`)."""
+        write_npz(path, mean=self.mean, scale=self.scale, coef=self.coef, platt=np.array(self.platt),
+                  constant=np.array(np.nan if self.constant is None else self.constant),
+                  columns=np.array([-1] if self.columns is None else self.columns),
+                  info=np.array(json.dumps(self.info, default=str)), version=np.array(CACHE_VERSION),
+                  cnn_weight=np.array(self.cnn_weight),
+                  cnn_config=np.array(json.dumps(None if self.cnn is None else dataclasses.asdict(self.cnn.config))),
+                  state_weight=np.array(self.state_weight),
+                  **({} if self.cnn is None else {f"cnn/{k}": v for k, v in self.cnn.state_arrays().items()}),
+                  **({} if self.state is None else {f"state/{k}": v for k, v in self.state.arrays().items()}))
 
     @classmethod
     def load(cls, path: pathlib.Path, config: EmbeddedConfig) -> "EmbeddedAssessor | None":
-        try:
-            z = np.load(path)
+        """The model saved at ``path``, or ``None`` when it is missing, of another format version,
+        or damaged (a damaged file is named in the ``activepose_envs.cache`` log)."""
+        return load_entry(path, lambda p: cls._read(p, config))
+
+    @classmethod
+    def _read(cls, path: pathlib.Path, config: EmbeddedConfig) -> "EmbeddedAssessor | None":
+        with np.load(path) as z:
             if int(z["version"]) != CACHE_VERSION:
                 return None
             c = float(z["constant"])
@@ -592,8 +596,6 @@ class EmbeddedAssessor:
                     None if np.isnan(c) else c, None if int(z["columns"][0]) < 0 else z["columns"],
                     cnn, float(z["cnn_weight"]) if cnn is not None else 0.0,
                     state, float(z["state_weight"]) if state is not None else 0.0)
-        except (OSError, KeyError, ValueError, TypeError):
-            return None  # damaged entry: retrain
         m.from_cache = True
         m.cache_path = path
         return m
@@ -602,27 +604,31 @@ class EmbeddedAssessor:
     def for_part(cls, part, estimator=None, config: EmbeddedConfig = EmbeddedConfig(),
                  use_cache: bool = True) -> "EmbeddedAssessor":
         """The assessor of ``part`` (a Part, library name or CAD path): from the cache, or
-        trained now (with ``estimator``, default ``RenderCompareEstimator(part)``) and cached."""
+        trained now (with ``estimator``, default ``RenderCompareEstimator(part)``) and cached.
+
+        Trained once across concurrent processes: one trains while the others wait for its
+        model and load it (:func:`activepose_envs.cache.load_or_build`)."""
         from activepose_envs.objects import resolve_object
 
         part = resolve_object(part) if not hasattr(part, "mesh") else part
         path = cache_path(part, config, estimator)
-        if use_cache and path.is_file():
-            m = cls.load(path, config)
-            if m is not None:
-                return m
-        if estimator is None:
-            from activepose_envs.perception import RenderCompareEstimator
 
-            estimator = RenderCompareEstimator(part)
-        m = train_embedded(part, estimator, config)
-        m.save(path)
+        def train() -> EmbeddedAssessor:
+            est = estimator
+            if est is None:
+                from activepose_envs.perception import RenderCompareEstimator
+
+                est = RenderCompareEstimator(part)
+            return train_embedded(part, est, config)
+
+        m = load_or_build(path, lambda p: cls._read(p, config), train, lambda p, model: model.save(p),
+                          use_cache=use_cache)
         m.cache_path = path
         return m
 
 
 def cache_root() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("ACTIVEPOSE_CACHE_DIR", pathlib.Path.home() / ".cache" / "activepose_gym")) / "assessor"
+    return cache_dir("assessor")
 
 
 def cache_path(part, config: EmbeddedConfig, estimator=None) -> pathlib.Path:

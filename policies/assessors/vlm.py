@@ -50,6 +50,9 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from activepose_envs.cache import cache_dir as _cache_dir
+from activepose_envs.cache import load_entry, write_text
+
 from .base import Exemplars
 
 log = logging.getLogger(__name__)
@@ -86,7 +89,7 @@ class VLMConfig:
     max_backoff_s: float = 30.0
     top_logprobs: int = 20
     cache_dir: pathlib.Path | None = field(
-        default_factory=lambda: pathlib.Path(os.environ.get("ACTIVEPOSE_CACHE_DIR", pathlib.Path.home() / ".cache" / "activepose_gym")) / "vlm"
+        default_factory=lambda: _cache_dir("vlm")
     )
 
 
@@ -242,13 +245,11 @@ class VLMAssessor:
             raise ValueError(f"the query crop must be an (H, W, 3) uint8 RGB image, got {crop.shape} {crop.dtype}")
         t0 = time.perf_counter()
         path = self._cache_path(crop)
-        if path is not None and path.is_file():
-            try:
-                p = float(json.loads(path.read_text())["p_amb"])
+        if path is not None:  # a damaged entry is named in the log and fetched again
+            p = load_entry(path, lambda f: float(json.loads(f.read_text())["p_amb"]))
+            if p is not None:
                 self.last_latency_s.append(time.perf_counter() - t0)
                 return p
-            except (ValueError, KeyError, json.JSONDecodeError):
-                pass  # a damaged entry is fetched again
         resp = self._post(self.request_body(crop))
         try:
             lp = resp["choices"][0]["logprobs"]["content"][0]["top_logprobs"]
@@ -261,10 +262,7 @@ class VLMAssessor:
             raise VLMError("the VLM response's top_logprobs list is empty; the server must return top_logprobs")
         p, l_yes, l_no = yes_no_probability(lp)
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps({"p_amb": p, "l_yes": l_yes, "l_no": l_no, "model": self.config.model}))
-            os.replace(tmp, path)
+            write_text(path, json.dumps({"p_amb": p, "l_yes": l_yes, "l_no": l_no, "model": self.config.model}))
         self.last_latency_s.append(time.perf_counter() - t0)
         return p
 
