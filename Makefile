@@ -26,7 +26,7 @@ bench: setup
 
 # Re-resolve the lock file after changing dependencies in pyproject.toml.
 lock: setup
-	$(VENV)/bin/uv pip compile pyproject.toml --extra train --extra dev --python-version 3.12 -o requirements.lock
+	$(VENV)/bin/uv pip compile pyproject.toml --extra train --extra ray --extra dev --python-version 3.12 -o requirements.lock
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -2,7 +2,7 @@
 
     python -m benchmarks.assembly [--methods fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose]
         [--trials 20] [--seed 0] [--workers 1] [--out DIR] [--checkpoint PATH] [--activepose-camera diffusion|pose_servo]
-        [--placement lying|lying_high_entropy]
+        [--placement lying|lying_high_entropy] [--backend process|ray] [--address auto]
 
 ``--methods oracle+pose_servo`` adds a privileged reference row (the true pose handed over):
 what the grasp, carry and insertion achieve without estimation errors.
@@ -26,7 +26,8 @@ import pathlib
 import time
 from collections import Counter
 
-from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
+from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
+                     wilson_interval, write_table)
 
 DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",
@@ -197,7 +198,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--placement", default="lying", choices=["lying", "lying_high_entropy"],
                     help="the peg's start: any lying pose (default) or an ambiguous first view of one "
                          "(writes assembly_lying_high_entropy.md)")
+    add_backend_arguments(ap)
     args = ap.parse_args(argv)
+    check_backend_arguments(ap, args)
     from policies.assembly.methods import METHODS
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -225,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     for v, n in sorted(n_new.items()):  # the provenance of every run that added trials (earlier ones are read back)
         with open(runs_log, "a") as f:
             f.write(f"\n{n} trial(s) (results version {v}) added by:\n" + provenance("benchmarks.assembly") + "\n")
-    run_trials(jobs, run_one, jsonl, args.workers, "assembly")
+    run_trials(jobs, run_one, jsonl, args.workers, "assembly", backend=args.backend, address=args.address)
     # The table: every finished trial of these methods and seeds, all camera variants of a
     # method (e.g. ActivePose with the diffusion tracker and with Pose-Servo) as their own rows.
     # (the checkpoint is hashed only when a diffusion-tracked trial is looked at; checkpoint_digest

@@ -150,28 +150,78 @@ def load_done(path: pathlib.Path) -> dict[str, dict]:
     return done
 
 
+#: Where trials run: ``process`` (a pool of local worker processes, the default) or ``ray``
+#: (one Ray task per trial, locally or on a cluster: :mod:`benchmarks.ray_backend`).
+BACKENDS = ("process", "ray")
+
+
+def add_backend_arguments(ap) -> None:
+    """``--backend process|ray`` and ``--address`` on a benchmark's ``argparse`` parser (its
+    ``--workers`` sets the local pool's, or local Ray instance's, size); check them with
+    :func:`check_backend_arguments`."""
+    ap.add_argument("--backend", choices=BACKENDS, default="process",
+                    help="run the trials in a local process pool (default) or on Ray, one task per trial "
+                         "(pip install 'activepose-gym[ray]')")
+    ap.add_argument("--address", default=None,
+                    help="with --backend ray: the cluster to run on ('auto': the one `ray start --head` runs here, "
+                         "or ray://host:10001); default: a local Ray instance of --workers CPUs")
+
+
+def check_backend_arguments(ap, args) -> None:
+    """``ap.error`` (exit 2 with the message) when ``--address`` comes without ``--backend ray``
+    or Ray is not installed for it."""
+    if args.address and args.backend != "ray":
+        ap.error("--address needs --backend ray")
+    if args.backend == "ray":
+        from .ray_backend import require_ray
+
+        try:
+            require_ray()
+        except ImportError as e:
+            ap.error(str(e))
+
+
 def run_trials(jobs: Sequence[dict], worker: Callable[[dict], dict], out_jsonl: pathlib.Path,
-               workers: int = 1, label: str = "trials") -> list[dict]:
+               workers: int = 1, label: str = "trials", backend: str = "process",
+               address: str | None = None) -> list[dict]:
     """Run every job not yet in ``out_jsonl``, appending each result as it finishes.
 
-    ``jobs`` are dicts with a unique ``key``; ``worker(job)`` returns a JSON-able dict. An
-    interrupted run resumes: finished trials are read back, none is lost or duplicated.
+    ``jobs`` are dicts with a unique ``key``; ``worker(job)`` (a module-level function, so that
+    worker processes can import it) returns a JSON-able dict. An interrupted run resumes:
+    finished trials are read back, none is lost or duplicated. Only this (the driver) process
+    writes ``out_jsonl``, whatever the backend.
+
+    Args:
+        workers: ``process`` backend: worker processes (1: run in this process); ``ray`` without
+            ``address``: the CPUs of the local Ray instance started for the run.
+        backend: ``"process"`` or ``"ray"`` (:data:`BACKENDS`; one Ray task per trial,
+            :mod:`benchmarks.ray_backend`).
+        address: ``ray`` only: the Ray cluster to connect to (``"auto"``, ``"ray://host:10001"``).
     """
+    import contextlib
     import json
     import multiprocessing as mp
 
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if address and backend != "ray":
+        raise ValueError("a Ray address needs backend='ray'")
+    if backend == "ray":
+        from .ray_backend import ray_results, require_ray
+
+        require_ray()  # a missing Ray fails now, also when nothing is left to run
     out_jsonl.parent.mkdir(parents=True, exist_ok=True)
     done = load_done(out_jsonl)
     todo = [j for j in jobs if j["key"] not in done]
-    print(f"{label}: {len(jobs)} in total, {len(jobs) - len(todo)} already done, {len(todo)} to run "
-          f"with {workers} worker(s)", flush=True)
+    how = "on Ray" if backend == "ray" else f"with {workers} worker(s)"
+    print(f"{label}: {len(jobs)} in total, {len(jobs) - len(todo)} already done, {len(todo)} to run {how}", flush=True)
     t0 = time.time()
     with open(out_jsonl, "a+b") as fb:
         if fb.tell():  # a line cut off by an interruption: end it, so the next record starts clean
             fb.seek(-1, os.SEEK_END)
             if fb.read(1) != b"\n":
                 fb.write(b"\n")
-    with open(out_jsonl, "a") as f:
+    with open(out_jsonl, "a") as f, contextlib.ExitStack() as stack:
         def record(res: dict, i: int) -> None:
             f.write(json.dumps(res) + "\n")
             f.flush()
@@ -181,14 +231,17 @@ def run_trials(jobs: Sequence[dict], worker: Callable[[dict], dict], out_jsonl: 
             print(f"\r{label}: {i}/{len(todo)} done, {el:.0f} s elapsed, ~{el / i * (len(todo) - i):.0f} s left",
                   end="", flush=True)
 
-        if workers <= 1:
-            for i, job in enumerate(todo, 1):
-                record(worker(job), i)
+        if not todo:
+            results = iter(())
+        elif backend == "ray":
+            results = stack.enter_context(contextlib.closing(ray_results(worker, todo, workers, address, label)))
+        elif workers <= 1:
+            results = (worker(job) for job in todo)
         else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers) as pool:
-                for i, res in enumerate(pool.imap_unordered(worker, todo), 1):
-                    record(res, i)
+            pool = stack.enter_context(mp.get_context("spawn").Pool(workers))
+            results = pool.imap_unordered(worker, todo)
+        for i, res in enumerate(results, 1):
+            record(res, i)
     if todo:
         print()
     return [done[j["key"]] for j in jobs]

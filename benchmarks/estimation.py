@@ -3,6 +3,7 @@
     python -m benchmarks.estimation [--methods fixed_view,random_nbv,entropy_nbv,assessor_nbv,activepose_paper,activepose]
         [--ablations] [--placements high_entropy,random,hidden_feature] [--objects flange,keyed_shaft,bolt_plate,peg,<cad.stl>]
         [--trials 25] [--seed 0] [--workers 2] [--assessor embedded|vlm] [--timing N] [--out DIR]
+        [--backend process|ray] [--address auto]
 
 A trial is one ``ActivePose/Estimation-v0`` episode (D435 noise on, NBV budget L = 3) of
 one (object, placement, seed); every method runs on the same seeds (paired: same placement,
@@ -38,9 +39,11 @@ from typing import Any
 
 import numpy as np
 
+from activepose_envs.cache import cache_dir
 from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
-from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
+from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
+                     wilson_interval, write_table)
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
@@ -66,7 +69,7 @@ LABELS = {
     "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
 }
 DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
-UNSEEN_DIR = pathlib.Path.home() / ".cache" / "activepose_gym" / "benchmark_cad"
+UNSEEN_DIR = cache_dir("benchmark_cad")  # $ACTIVEPOSE_CACHE_DIR/benchmark_cad
 
 
 PLACEMENTS = "high_entropy,random,hidden_feature"
@@ -596,7 +599,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
+    add_backend_arguments(ap)
     args = ap.parse_args(argv)
+    check_backend_arguments(ap, args)
     import activepose_envs  # noqa: F401  (selects MUJOCO_GL, which the provenance names)
 
     prov = provenance("benchmarks.estimation")  # at the start: the code that runs the trials
@@ -635,7 +640,8 @@ def main(argv: list[str] | None = None) -> None:
     if jobs:
         runs.append(prov)
         runs_path.write_text(json.dumps(runs, indent=1))
-    run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials")
+    run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials", backend=args.backend,
+               address=args.address)
     records = [r for r in (current_record(x) for x in load_done(out_jsonl).values()) if r is not None
                and r["assessor"] == args.assessor
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]

@@ -1,7 +1,7 @@
 """Active pose tracking in simulation: the paper's Table II layout.
 
     python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion,diffusion_paper] [--scenarios linear,circular,occlusion,random]
-        [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR]
+        [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR] [--backend process|ray] [--address auto]
         [--checkpoint checkpoints/diffusion_tracker/pretrained_model] [--tracker-samples 2] [--inference-steps 8]
         [--combine mean|medoid] [--execute prefix|tail] [--executed-tail 5] [--replan-every 2]
 
@@ -37,7 +37,8 @@ from collections import defaultdict
 
 import numpy as np
 
-from .common import RESULTS_DIR, provenance, run_trials, wilson_interval, write_table
+from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
+                     wilson_interval, write_table)
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS as SCENARIO_IDS
 METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "expert": "Expert (privileged)",
@@ -235,7 +236,9 @@ def main(argv: list[str] | None = None) -> None:
     from policies.tracking.expert import EXPERT_OPTION_DEFAULTS, add_expert_arguments, expert_config_from_args
 
     add_expert_arguments(ap)
+    add_backend_arguments(ap)
     args = ap.parse_args(argv)
+    check_backend_arguments(ap, args)
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
     objects = [o for o in args.objects.split(",") if o]
@@ -297,7 +300,8 @@ def main(argv: list[str] | None = None) -> None:
         jobs += [{"key": f"{prefix}|{s}|{o}|{args.seed + i}{tag}", "method": m, "scenario": s, "object": o,
                   "seed": args.seed + i, **fields}
                  for s in scenarios for o in objects for i in range(args.trials)]
-    results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking")
+    results = run_trials(jobs, run_one, args.out / "tracking_trials.jsonl", args.workers, "tracking",
+                         backend=args.backend, address=args.address)
     method_of = {j["key"]: j["method"] for j in jobs}
     results = [{**r, "method": method_of[r["key"]]} for r in results]
 
@@ -349,7 +353,8 @@ def main(argv: list[str] | None = None) -> None:
             extra += (f"  - {METHOD_LABELS[m]} (`{cfg.trial_tag or 'paper'}`): DDIM {cfg.inference_steps or 10} steps, "
                       f"{n_h}, {run}; latency per call median {lat['median_ms']:.1f} ms, p90 {lat['p90_ms']:.1f} ms "
                       f"over {lat['calls']} calls with {lat['threads']} torch threads (dedicated run after the trials); "
-                      f"inside the trials (1 thread per worker, {args.workers} workers) median "
+                      f"inside the trials (1 thread per worker, "
+                      f"{args.workers if args.backend == 'process' else 'Ray'} workers) median "
                       f"{np.median(per_call) if per_call else float('nan'):.1f} ms per call, one call per "
                       f"{n_run} steps\n")
         log = ckpt.parent / "train.log"
