@@ -7,7 +7,7 @@ The Franka Panda is resolved through the ``mujoco-menagerie`` package:
 * offline, point ``MENAGERIE_ROOT`` at a folder holding ``franka_emika_panda/``
   (a checkout of google-deepmind/mujoco_menagerie).
 
-``menagerie_assets/manifest.json`` names every model used and the git tree id (``oid``)
+``activepose_envs/menagerie_manifest.json`` (installed with the package) names every model used and the git tree id (``oid``)
 it was written against; a mismatch with the installed registry is reported as a warning.
 """
 
@@ -19,9 +19,7 @@ import pathlib
 import warnings
 from dataclasses import dataclass
 
-PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
-ASSETS_DIR = PROJECT_ROOT / "menagerie_assets"
-MANIFEST_PATH = ASSETS_DIR / "manifest.json"
+MANIFEST_PATH = pathlib.Path(__file__).resolve().parent / "menagerie_manifest.json"
 
 
 class MenagerieUnavailableError(RuntimeError):
@@ -56,7 +54,7 @@ def resolve_model_dir(name: str = "franka_emika_panda") -> pathlib.Path:
     expected = manifest.get(name)
     if expected is not None and expected.oid != robot.oid:
         warnings.warn(
-            f"menagerie_assets/manifest.json pins {name} at oid {expected.oid[:12]} but the installed "
+            f"{MANIFEST_PATH.name} pins {name} at oid {expected.oid[:12]} but the installed "
             f"mujoco-menagerie registry has {robot.oid[:12]}; the scene may differ from the one tested.",
             stacklevel=2,
         )
