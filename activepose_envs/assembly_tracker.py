@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .camera import CameraIntrinsics
-from .envs.tracking import TrackerNoise
-from .geometry import axis_angle_to_matrix, invert, make_pose, rotation_angle
+from .geometry import invert, make_pose, rotation_angle
+from .tracker_noise import TrackerNoise
 from .visibility import VisibilityModel
 
 
@@ -98,9 +98,7 @@ class HandoverTracker:
             b = self.visibility.body
             T = make_pose(data.xmat[b].reshape(3, 3), data.xpos[b]) @ self.offset
             if self.noise is not None:
-                n = self.noise
-                dR = axis_angle_to_matrix(rng.normal(size=3), np.radians(n.rot_deg) * abs(rng.normal()))
-                T = make_pose(T[:3, :3] @ dR, T[:3, 3] + rng.normal(0, n.trans_m, 3))
+                T = self.noise.perturb(T, rng)
             self.last = T
             self.ever_valid = True
         return TrackResult(self.last.copy(), bool(valid), float(vis.visible_fraction), bool(vis.in_fov))

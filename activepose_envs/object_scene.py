@@ -26,6 +26,7 @@ from .camera import CameraIntrinsics
 from .depth_noise import D435NoiseConfig, apply_d435_noise
 from .geometry import R_MJCAM_CVCAM, matrix_to_quat_wxyz
 from .rendering import Frame, Renderer
+from .workcell import KEY_LIGHT_HEIGHT
 
 
 @dataclass(frozen=True)
@@ -36,10 +37,6 @@ class ObjectSceneConfig:
     object_specular: float = 0.6  # the workcell's ``object_metal`` material
     object_shininess: float = 0.5
     max_size: tuple[int, int] = (640, 480)
-
-
-#: Height of the workcell's key light above the table top (``workcell.build_workcell_spec``).
-KEY_LIGHT_HEIGHT = 2.2
 
 
 class ObjectScene:
@@ -174,4 +171,4 @@ def table_frame_under(T_cam_obj: NDArray, mesh: trimesh.Trimesh, up_obj: NDArray
     return np.asarray(T_cam_obj) @ T_obj_table
 
 
-__all__ = ["KEY_LIGHT_HEIGHT", "ObjectScene", "ObjectSceneConfig", "table_frame_under"]
+__all__ = ["ObjectScene", "ObjectSceneConfig", "table_frame_under"]

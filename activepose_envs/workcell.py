@@ -28,7 +28,6 @@ from numpy.typing import NDArray
 from . import assets
 from .camera import D435_COLOR_640x480, D435_SENSOR_SIZE, CameraIntrinsics, camera_intrinsics, d435_intrinsics
 from .geometry import R_MJCAM_CVCAM, make_pose, matrix_to_quat_wxyz
-from .object_scene import KEY_LIGHT_HEIGHT
 
 SENSING = "sensing/"
 MANIP = "manip/"
@@ -43,6 +42,11 @@ MOUNT_LENGTH = 0.02  # bracket between the flange and the housing
 OCCLUDER_HALF_SIZE = (0.09, 0.07, 0.004)
 #: Flange -> camera optical frame (OpenCV axes aligned with the flange, lens 2*half+mount ahead).
 T_FLANGE_CAM = make_pose(np.eye(3), [0.0, 0.0, MOUNT_LENGTH + 2 * HOUSING_SIZE[2] + 0.001])
+
+
+#: Height of the workcell's key light above the table top (the object-only scenes of
+#: :mod:`activepose_envs.object_scene` place theirs the same way).
+KEY_LIGHT_HEIGHT = 2.2
 
 
 @dataclass(frozen=True)

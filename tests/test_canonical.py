@@ -13,7 +13,7 @@ from activepose_envs.objects.part import Part, Symmetry, mesh_content_hash
 from activepose_envs.perception import Observation, RenderCompareEstimator
 from activepose_envs.perception.canonical import CanonicalConfig, canonical_views, hemisphere_directions
 from activepose_envs.perception.crops import object_crop
-from activepose_envs.perception.high_entropy import HighEntropyPlacement
+from activepose_envs.placement import HighEntropyPlacement
 
 SMALL = CanonicalConfig(K=8, noise=False)
 

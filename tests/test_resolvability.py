@@ -7,7 +7,8 @@ import pytest
 import activepose_envs  # noqa: F401
 from activepose_envs.geometry import axis_angle_to_matrix, make_pose
 from activepose_envs.objects import make_part
-from activepose_envs.placement import StablePoses, available_placements, make_placement
+from activepose_envs.objects import StablePoses
+from activepose_envs.placement import available_placements, make_placement
 from activepose_envs.resolvability import near_symmetries, part_symmetries, rest_resolvability
 
 

@@ -52,8 +52,8 @@ from ..camera import CameraIntrinsics, validate_image_size
 from ..depth_noise import D435NoiseConfig, apply_d435_noise
 from ..geometry import invert, make_pose, pose_error, pose_to_vec9, symmetric_pose_error, vec9_to_pose
 from ..kinematics import CameraIK, IKConfig, IKResult
-from ..objects import Part, resolve_object
-from ..placement import Placement, StablePoses, make_placement
+from ..objects import Part, StablePoses, resolve_object
+from ..placement import Placement, make_placement
 from ..spaces import PoseVectorSpace
 from ..rendering import Renderer, RenderOptions, mask_from_segmentation
 from ..trajectory import JointTrajectory, follow

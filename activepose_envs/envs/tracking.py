@@ -47,34 +47,19 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from ..camera import validate_image_size
-from ..geometry import (axis_angle_to_matrix, invert, look_at, make_pose, mujoco_cam_to_opencv, pose_to_vec9,
+from ..geometry import (invert, look_at, make_pose, mujoco_cam_to_opencv, pose_to_vec9,
                         vec9_to_pose)
 from ..grasp import HAND_TO_TCP, grasp_for
-from ..kinematics import ArmIK, CameraIK, IKConfig
+from ..kinematics import ArmIK, CameraIK
 from ..objects import Part, resolve_object
 from ..rendering import Renderer, RenderOptions
 from ..scenarios import SCENARIOS, MotionBounds, object_motion
 from ..spaces import PoseVectorSpace
+from ..tracker_noise import TrackerNoise
 from ..visibility import VisibilityConfig, VisibilityModel
-from ..workcell import OCCLUDER_HALF_SIZE, T_FLANGE_CAM, Workcell, WorkcellConfig, compile_workcell
+from ..workcell import OCCLUDER_HALF_SIZE, Workcell, WorkcellConfig, compile_workcell
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # TCP z pointing down
-
-
-@dataclass(frozen=True)
-class TrackerNoise:
-    """Per-frame noise of the fast tracker, fitted to our estimator's ``track()`` error.
-
-    ``trans_m``: per-axis 1-sigma translation noise; the rotation noise is an angle of
-    ``rot_deg * |N(0, 1)|`` about a random axis. Fitted (robustly, to the median errors) by
-    ``python -m benchmarks.tracker_noise --episodes 2 --steps 80`` (benchmarks/results/
-    tracker_noise.md: 0.06 mm median translation and 0.42 deg median rotation error over
-    1,984 valid frames of the four parts and four scenarios). Simulation is optimistic: the
-    CAD model is exact and the depth model has no bias.
-    """
-
-    trans_m: float = 3.9e-5
-    rot_deg: float = 0.62
 
 
 @dataclass(frozen=True)
@@ -375,9 +360,7 @@ class TrackingEnv(gym.Env):
                                                           "in_fov": vis.in_fov, "hidden_by": hidden,
                                                           "occluded_by_occluder": False}
         if self.noise:
-            n = self.tracker_noise
-            dR = axis_angle_to_matrix(self._rng.normal(size=3), np.radians(n.rot_deg) * abs(self._rng.normal()))
-            T_wo = make_pose(T_wo[:3, :3] @ dR, T_wo[:3, 3] + self._rng.normal(0, n.trans_m, 3))
+            T_wo = self.tracker_noise.perturb(T_wo, self._rng)
         # The occluder is to blame when the part would be valid without it.
         freed = (vis.n_visible + vis.blocked_by.get(self._occluder_body, 0)) / max(vis.n_front, 1)
         by_occluder = (not valid) and vis.in_fov and freed >= self.config.min_visible_fraction

@@ -7,6 +7,7 @@ Public API::
     make_socket(clearance), SOCKET_DEPTH, peg_pose_in_socket(insertion)
     load_cad(path, units, name), resolve_object(obj, units), CADError, CADWarning
     convex_decomposition(mesh, max_pieces), cache_dir()
+    StablePoses.of(mesh)                         # .stable_poses: resting orientations
 
 All lengths are metres; a part's frame origin is the centre of its
 (twin's) axis-aligned bounding box.
@@ -27,6 +28,7 @@ from .library import (
     peg_pose_in_socket,
 )
 from .part import Part, Symmetry, mesh_content_hash
+from .stable_poses import StablePoses
 
 __all__ = [
     "BOLT_PLATE",
@@ -38,6 +40,7 @@ __all__ = [
     "Part",
     "SOCKET",
     "SOCKET_DEPTH",
+    "StablePoses",
     "Symmetry",
     "cache_dir",
     "convex_decomposition",

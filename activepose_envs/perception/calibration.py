@@ -31,6 +31,7 @@ from ..camera import D435_COLOR_640x480, CameraIntrinsics
 from ..depth_noise import D435NoiseConfig
 from ..geometry import pose_error
 from ..objects import Part, library_names, resolve_object
+from .estimator import EstimatorConfig, RenderCompareEstimator
 from .hypotheses import softmax_weights
 from .protocol import normalized_entropy
 from .views import ViewSampler
@@ -121,8 +122,6 @@ def calibrate(
         config: :class:`EstimatorConfig` of the estimator (default config).
         estimator_cls: the estimator class (default :class:`RenderCompareEstimator`).
     """
-    from .estimator import EstimatorConfig, RenderCompareEstimator
-
     if criterion not in ("nll", "auroc"):
         raise ValueError(f"criterion must be 'nll' or 'auroc', got {criterion!r}")
     estimator_cls = estimator_cls or RenderCompareEstimator

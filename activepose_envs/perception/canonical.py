@@ -30,10 +30,10 @@ from PIL import Image
 from ..cache import cache_dir, load_or_build, write_npz, write_text
 from ..camera import D435_COLOR_640x480, CameraIntrinsics
 from ..depth_noise import D435NoiseConfig
-from ..geometry import invert, look_at, make_pose
+from ..geometry import invert, look_at
 from ..object_scene import ObjectScene
 from ..objects import Part
-from ..placement import StablePoses
+from ..objects import StablePoses
 from .crops import object_crop
 from .protocol import Observation, PoseEstimator
 

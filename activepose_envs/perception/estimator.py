@@ -617,13 +617,5 @@ class RenderCompareEstimator:
                    "total": (time.perf_counter() - t0) * 1e3}
         return TrackResult(T.copy() if valid else prev.copy(), valid, visible, fitness, "; ".join(reasons), timings)
 
-    # ------------------------------------------------------------------ calibration
-    @classmethod
-    def calibrate(cls, parts: list[str | Part] | None = None, **kwargs: Any):
-        """Calibrate the softmax temperature on rendered views; see :func:`.calibration.calibrate`."""
-        from .calibration import calibrate
-
-        return calibrate(parts, estimator_cls=cls, **kwargs)
-
 
 __all__ = ["D435_SIGMA_COEFF", "EstimatorConfig", "RenderCompareEstimator"]

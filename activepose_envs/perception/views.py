@@ -25,7 +25,7 @@ from ..depth_noise import D435NoiseConfig, apply_d435_noise
 from ..geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from ..object_scene import ObjectScene
 from ..objects import Part
-from ..placement import StablePoses
+from ..objects import StablePoses
 from .protocol import Observation
 
 FEATURE_DEPTH_TOL = 0.002  # m

@@ -44,7 +44,7 @@ from typing import Any, Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-from .embedded import CROP_SIZE
+from activepose_envs.perception.crops import CROP_SIZE
 from .view_state import STATE_COLUMNS, state_row
 
 #: environment variable that sets the default number of labelling processes

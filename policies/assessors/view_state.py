@@ -13,7 +13,7 @@ r = 0.996; 150 validation views).  So, still self-supervised (no human labels; t
 ground truth of each training view):
 
 1. **Perception** -- one L2-regularised linear model per state variable on the standardised
-   image features (:func:`~policies.assessors.embedded.crop_features`): logistic for the
+   image features (:func:`~policies.assessors.crop_features.crop_features`): logistic for the
    binary ones (each frequent rest pose, the feature's visibility), ridge for the continuous
    ones (log feature pixels, feature share of the mask, elevation / 90 deg, standoff, log mask
    pixels).  Parts without a twin (a user's CAD file) skip the feature variables.
