@@ -2,15 +2,18 @@
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
-        [--state-only] [--max-steps N] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
+        [--state-only] [--max-steps N] [--repair] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
         [--dagger CHECKPOINT [--takeover-visible 0.5] [--takeover-distance-mm 60]
          [--takeover-off-axis-deg 15] [--takeover-hold 10]]
 
 Per scenario it records ``--episodes`` successful demonstrations (~200 frames at 10 Hz) of
 the scripted expert (or you, with ``--teleop keyboard`` in the MuJoCo viewer). Interrupt
 with Ctrl-C at any time: finished episodes are kept, and running the same command again
-resumes, appending only what is missing (progress is kept per object and scenario, so
-several ``--object`` runs into one root make one multi-part dataset). ``--state-only``
+resumes, appending only what is missing (progress is kept per object and scenario in
+``<root>.progress.json``, so several ``--object`` runs into one root make one multi-part
+dataset). A hard stop (``kill -9``, an OOM kill, a CI timeout) loses only the episode being
+recorded: every "saved" line means that episode is complete on disk, and the next run repairs
+the root (dropping the unfinished episode, with a one-line message) and resumes after it. ``--state-only``
 records no wrist video (``observation.state``, ``observation.environment_state`` and
 ``action`` only: what the diffusion tracker trains on; ~10x faster).
 ``--perturb-rot-deg`` / ``--perturb-pos-mm`` inject DART noise (:mod:`policies.teleop.perturbation`):
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import signal
 import sys
@@ -44,6 +48,56 @@ def _raise_interrupt(signum, frame) -> None:
 
 def _progress_path(root: pathlib.Path) -> pathlib.Path:
     return root.parent / (root.name + ".progress.json")
+
+
+def _load_progress(path: pathlib.Path) -> dict:
+    """The progress file's content (``{}`` when there is none)."""
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path} is not readable JSON ({e}); delete it to count every (part, scenario) "
+                         "from zero again") from e
+
+
+def _save_progress(path: pathlib.Path, progress: dict) -> None:
+    """Write the progress file atomically (a kill leaves the old or the new content, never half)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(progress, indent=1))
+    os.replace(tmp, path)
+
+
+def reconcile_progress(progress: dict, num_episodes: int) -> list[str]:
+    """Make the progress counts agree with a dataset that holds ``num_episodes`` episodes, in place.
+
+    Each ``progress[part/scenario]`` entry holds ``saved`` (episodes kept), ``next_seed``,
+    ``episodes`` (the dataset indices of its episodes) and, while an episode is being recorded,
+    ``pending`` (its ``seed`` and the ``episode_index`` it gets when saved). After a hard stop a
+    pending episode the dataset holds is counted (the stop came between saving it and writing
+    the progress), and episodes the dataset no longer holds (dropped by the repair) are
+    uncounted so that they are recorded again. Returns one message per change.
+    """
+    msgs = []
+    for key, entry in progress.items():
+        if not isinstance(entry, dict):
+            continue
+        pending = entry.pop("pending", None)
+        if pending is not None and pending["episode_index"] < num_episodes:
+            entry["episodes"] = entry.get("episodes", []) + [pending["episode_index"]]
+            entry["saved"] = entry.get("saved", 0) + 1
+            entry["next_seed"] = max(entry.get("next_seed", 0), pending["seed"] + 1)
+            msgs.append(f"{key}: seed {pending['seed']} was saved as episode {pending['episode_index']} "
+                        "before the stop; counted")
+        episodes = entry.get("episodes", [])
+        kept = [i for i in episodes if i < num_episodes]
+        # Counts without indices (progress files of older recorders) are trusted unless nothing survived.
+        saved = 0 if num_episodes == 0 else entry.get("saved", 0) - (len(episodes) - len(kept))
+        if saved != entry.get("saved", 0):
+            msgs.append(f"{key}: {entry.get('saved', 0) - saved} counted episode(s) are not in the dataset; "
+                        "they will be recorded again")
+            entry["saved"], entry["episodes"] = max(0, saved), kept
+    return msgs
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,10 +127,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--takeover-off-axis-deg", type=float, default=15.0,
                     help="DAgger: ... or when the part is this far off the optical axis")
     ap.add_argument("--takeover-hold", type=int, default=10, help="DAgger: steps the expert keeps control")
+    ap.add_argument("--repair", action="store_true",
+                    help="only repair a root left by a hard stop (drop the unfinished episode) and exit")
     from policies.tracking.expert import add_expert_arguments, expert_config_from_args
 
     add_expert_arguments(ap)
     args = ap.parse_args(argv)
+    if args.repair:
+        from .dataset import repair_dataset
+
+        if not (args.root / "meta" / "info.json").is_file():
+            ap.error(f"--repair: {args.root} is not a LeRobot dataset (no meta/info.json)")
+        try:
+            report = repair_dataset(args.root)
+        except ValueError as e:
+            ap.error(f"--repair: {e}")
+        print(report.summary() if report else f"{args.root}: nothing to repair (every episode is complete)")
+        return 0
     if args.max_steps is not None and args.max_steps < 1:
         ap.error(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.max_steps is not None and args.teleop == "keyboard":
@@ -134,7 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _raise_interrupt)
     progress_file = _progress_path(args.root)
-    progress = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
+    try:
+        progress = _load_progress(progress_file)
+    except ValueError as e:
+        ap.error(str(e))
+    for msg in reconcile_progress(progress, recorder.num_episodes):
+        print(f"progress: {msg}", file=sys.stderr, flush=True)
     try:
         for sc in scenarios:
             env = gym.make(SCENARIO_IDS[sc], object=args.object,
@@ -146,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
             tries = 0
             while done["saved"] < args.episodes and tries < args.max_tries:
                 seed = done["next_seed"]
+                episode_index = recorder.num_episodes
+                progress[key] = {**done, "pending": {"seed": seed, "episode_index": episode_index}}
+                _save_progress(progress_file, progress)
                 if args.teleop == "keyboard":
                     from .keyboard import run_interactive
 
@@ -169,9 +244,11 @@ def main(argv: list[str] | None = None) -> int:
                           f"({out.frames} frames)", flush=True)
                 tries += 1
                 done["next_seed"] = seed + 1
-                done["saved"] += int(out_saved)
+                if out_saved:
+                    done["saved"] += 1
+                    done["episodes"] = done.get("episodes", []) + [episode_index]
                 progress[key] = done
-                progress_file.write_text(json.dumps(progress, indent=1))
+                _save_progress(progress_file, progress)
             env.close()
             if done["saved"] < args.episodes:
                 print(f"warning: {sc}: only {done['saved']} successful demonstrations in {tries} tries", file=sys.stderr)
