@@ -239,6 +239,10 @@ def main(argv: list[str] | None = None) -> None:
     add_backend_arguments(ap)
     args = ap.parse_args(argv)
     check_backend_arguments(ap, args)
+    if any(m.startswith("diffusion") for m in args.methods.split(",")):
+        from policies.media import configure_video_backend
+
+        configure_video_backend()  # one line, not torchcodec's traceback, where FFmpeg's libraries are missing
     methods = [m for m in args.methods.split(",") if m]
     scenarios = [s for s in args.scenarios.split(",") if s]
     objects = [o for o in args.objects.split(",") if o]

@@ -40,14 +40,20 @@ STEPS=${2:-2000}
 ROOT=${3:-data/activepose_tracking_state}
 shift $(( $# < 3 ? $# : 3 ))
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-LEROBOT_TRAIN=${LEROBOT_TRAIN:-$(dirname "$0")/../.venv/bin/lerobot-train}
+# lerobot-train through policies.media: one line instead of torchcodec's traceback where
+# FFmpeg's shared libraries are missing (LEROBOT_TRAIN=/path/to/lerobot-train runs it directly).
+if [[ -n "${LEROBOT_TRAIN:-}" ]]; then
+  TRAIN=("$LEROBOT_TRAIN")
+else
+  TRAIN=("$(dirname "$0")/../.venv/bin/python" -m policies.media lerobot-train)
+fi
 POLICY=(--policy.type=activepose_diffusion --policy.relative_frame=flange)
 if [[ -n "${INIT_FROM:-}" ]]; then
   [[ -f "$INIT_FROM/config.json" && -f "$INIT_FROM/model.safetensors" ]] || {
     echo "INIT_FROM=$INIT_FROM is not a pretrained_model folder (config.json + model.safetensors)" >&2; exit 2; }
   POLICY+=(--policy.pretrained_path="$INIT_FROM")
 fi
-exec "$LEROBOT_TRAIN" \
+exec "${TRAIN[@]}" \
   --dataset.repo_id=local/activepose_tracking_state --dataset.root="$ROOT" \
   --policy.discover_packages_path=policies.tracking.lerobot_policy \
   "${POLICY[@]}" --policy.device=cpu --policy.push_to_hub=false \

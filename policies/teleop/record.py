@@ -192,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
         except (FileNotFoundError, ValueError) as e:
             ap.error(f"--dagger: {e}")
     try:
+        from policies.media import configure_video_backend
+
+        configure_video_backend()  # one line, not torchcodec's traceback, where FFmpeg's libraries are missing
         recorder = DemoRecorder(args.root, args.repo_id, image_size=None if args.state_only else (224, 224))
     except (ValueError, FileExistsError) as e:
         ap.error(str(e))

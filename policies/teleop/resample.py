@@ -135,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repo-id", default="local/activepose_tracking")
     ap.add_argument("--new-repo-id", default=None, help="default: --repo-id")
     a = ap.parse_args(argv)
+    from policies.media import configure_video_backend
+
+    configure_video_backend()  # one line, not torchcodec's traceback, where FFmpeg's libraries are missing
     t0 = time.time()
     try:
         r = resample_dataset(a.src, a.dst, a.factor, a.repo_id, a.new_repo_id)
