@@ -15,7 +15,7 @@ from activepose_envs.envs.tracking import TrackingConfig
 from activepose_envs.geometry import vec9_to_pose
 from activepose_envs.inspect import main as inspect_main
 from activepose_envs.inspect import make_env_and_policy, run_episode
-from activepose_envs.viz import RerunRecorder
+from activepose_envs.viz import RecorderConfig, RerunRecorder
 from activepose_envs.viz.scene import simplify_mesh
 from activepose_envs.workcell import T_FLANGE_CAM
 from policies.tracking import PoseServoPolicy
@@ -135,7 +135,7 @@ def test_every_step_is_on_both_timelines_and_meshes_are_static(estimation):
     for entity in ["/world/cameras/wrist/image/rgb", "/world/cameras/world/image/depth",
                    "/world/bodies/sensing/link7"]:
         col = "EncodedImage:blob" if entity.endswith("rgb") else (
-            "DepthImage:buffer" if entity.endswith("depth") else "Transform3D:translation")
+            "EncodedDepthImage:blob" if entity.endswith("depth") else "Transform3D:translation")
         assert [t for t, _ in rrd.temporal(entity, col)] == list(range(n)), entity
     sim = [t for t, _ in rrd.temporal("/world/bodies/sensing/link7", "Transform3D:translation", "sim_time")]
     assert len(sim) == n and sim[0].total_seconds() == 0.0
@@ -157,9 +157,16 @@ def test_logged_camera_pose_and_images_are_the_observation(estimation):
         np.testing.assert_allclose(np.asarray(logged[ev.step]).reshape(3), want, atol=1e-6)
     K = np.asarray(rrd.temporal("/world/cameras/wrist/image", "Pinhole:image_from_camera")[0][1]).reshape(3, 3)
     np.testing.assert_allclose(K.T, events[0].obs["intrinsics"], atol=1e-3)  # rerun stores column-major
-    # Depth in millimetres, losslessly within 1 mm of the observation.
-    buf = rrd.temporal("/world/cameras/wrist/image/depth", "DepthImage:buffer")[0][1]
-    depth_mm = np.frombuffer(bytes(buf[0]), dtype=np.uint16).reshape(events[0].obs["depth"].shape)
+    # Depth in millimetres as a 16-bit PNG, losslessly within 1 mm of the observation, at every view.
+    import io
+
+    from PIL import Image
+
+    pngs = rrd.temporal("/world/cameras/wrist/image/depth", "EncodedDepthImage:blob")
+    assert [t for t, _ in pngs] == [ev.step for ev in events]
+    assert rrd.temporal("/world/cameras/wrist/image/depth", "EncodedDepthImage:media_type")[0][1] == ["image/png"]
+    depth_mm = np.asarray(Image.open(io.BytesIO(bytes(pngs[0][1][0]))), dtype=np.uint16)
+    assert depth_mm.shape == events[0].obs["depth"].shape
     assert np.abs(depth_mm / 1000.0 - events[0].obs["depth"]).max() <= 0.0005 + 1e-6
     masks = rrd.temporal("/world/cameras/wrist/image/mask", "SegmentationImage:buffer")
     mask = np.frombuffer(bytes(masks[0][1][0]), dtype=np.uint8).reshape(events[0].obs["mask"].shape)
@@ -202,7 +209,34 @@ def test_the_file_carries_the_default_layout(estimation):
 
 def test_recordings_stay_small(estimation, tracking):
     assert os.path.getsize(estimation[1]) < 8e6
-    assert os.path.getsize(tracking[1]) < 8e6
+    assert os.path.getsize(tracking[1]) < 6e6
+
+
+def test_tracking_logs_depth_and_masks_at_a_reduced_rate_and_rgb_as_jpeg(tracking):
+    rrd, _, _ = tracking
+    every = RecorderConfig().depth_every or 10  # the tracking default: every 10th control step
+    want = sorted({0, TRACK_STEPS} | set(range(0, TRACK_STEPS + 1, every)))  # reset, every k-th, the last
+    for cam in ("wrist", "world"):
+        assert [t for t, _ in rrd.temporal(f"/world/cameras/{cam}/image/depth", "EncodedDepthImage:blob")] == want
+        assert [t for t, _ in rrd.temporal(f"/world/cameras/{cam}/image/mask", "SegmentationImage:buffer")] == want
+        rgb = rrd.temporal(f"/world/cameras/{cam}/image/rgb", "EncodedImage:media_type")
+        assert [t for t, _ in rgb] == list(range(TRACK_STEPS + 1)) and rgb[0][1] == ["image/jpeg"]
+
+
+def test_image_flags_set_the_rates_quality_and_depth_encoding(tmp_path):
+    out = tmp_path / "flags.rrd"
+    assert inspect_main(["--env", "ActivePose/TrackLinear-v0", "--policy", "pose_servo", "--steps", "4",
+                         "--out", str(out), "--render-size", "80x60", "--depth-every", "2", "--mask-every", "4",
+                         "--raw-depth", "--image-every", "3", "--jpeg-quality", "30"]) == 0
+    rrd = Rrd(out)
+    assert [t for t, _ in rrd.temporal("/world/cameras/world/image/depth", "DepthImage:buffer")] == [0, 2, 4]
+    assert not rrd.temporal("/world/cameras/world/image/depth", "EncodedDepthImage:blob")  # raw, not PNG
+    assert [t for t, _ in rrd.temporal("/world/cameras/world/image/mask", "SegmentationImage:buffer")] == [0, 4]
+    assert [t for t, _ in rrd.temporal("/world/cameras/world/image/rgb", "EncodedImage:blob")] == [0, 3, 4]
+    with pytest.raises(ValueError, match="depth_every"):
+        RecorderConfig(depth_every=0)
+    with pytest.raises(ValueError, match="jpeg_quality"):
+        RecorderConfig(jpeg_quality=0)
 
 
 # ----------------------------------------------------------------------------- tracking

@@ -20,7 +20,8 @@ Entity paths (spatial ones in the world frame, metres; poses named ``T_<to>_<fro
 * ``world/bodies/<body>`` — workcell meshes (static) and per-step body transforms; the true
   object pose is ``world/bodies/object`` (green).
 * ``world/cameras/{wrist,world}`` — camera pose; ``.../image``: pinhole with ``rgb`` (JPEG),
-  ``depth`` (uint16 mm) and ``mask`` (segmentation, 1 = object).
+  ``depth`` (uint16 mm, lossless PNG; every view in estimation, every 10th step in tracking
+  and insertion by default, :class:`RecorderConfig`) and ``mask`` (segmentation, 1 = object).
 * ``world/object/estimate`` — the agent's estimate (estimation, orange) or the tracker's pose
   (tracking; orange when valid, red when invalid and held).
 * ``episode/reward``, ``episode/return`` — scalars; ``episode/events`` — text log.
@@ -36,7 +37,10 @@ Entity paths (spatial ones in the world frame, metres; poses named ``T_<to>_<fro
   to red = high weight, labelled), ``estimation/hypothesis_weights`` (bar chart),
   ``estimation/metrics/{entropy,p_amb,top_weight}``, ``estimation/candidates/<j>``
   (candidate view j: frustum coloured by its score S and labelled; ``.../image/imagined``:
-  its imagined render), ``estimation/nbv`` (the chosen next-best view, yellow).
+  its imagined render), ``estimation/candidate_scores`` (bar chart of S), ``estimation/nbv``
+  (the chosen next-best view, yellow); the hypotheses are translucent (the true part shows
+  through), and ``estimation/metrics/{entropy,top_weight,n_hypotheses}`` follow the posterior
+  over the episode.
 * ``tracking/trajectories/{camera,object,estimate}`` — growing line strips of the wrist
   camera, the true object and the valid tracker estimates; ``tracking/target`` — the
   commanded flange target (axes); ``tracking/observation/wrist`` — the policy's own pixels
@@ -47,6 +51,13 @@ Entity paths (spatial ones in the world frame, metres; poses named ``T_<to>_<fro
   valid again, pose loss, completion.
 * Hooks (tracking): ``tracking/horizon`` (a predicted horizon: line + points) and
   ``tracking/tail`` (its executed part).
+* ``ActivePose/PegInHole-v0``: the estimation phase as above; then ``assembly/events`` (grasp,
+  tracking view, tracker validity, the outcome and its failure cause), ``assembly/metrics/<name>``
+  (``force_n``, ``peak_force_n``, ``insertion_mm``, ``lateral_mm``, ``tilt_deg``, ``yaw_deg``,
+  ``pose_valid``, ``socket_valid``, ``visible_fraction``, ``success``), ``world/object/estimate``
+  (the tracked peg), ``assembly/socket_estimate`` (the tracked socket, axes),
+  ``assembly/targets/{camera,tcp}`` (the action's flange and TCP targets) and
+  ``assembly/trajectories/{tcp,peg,peg_estimate}``.
 
 Extras (agents): call ``log_extras(name, data)`` or the typed helpers
 (:meth:`RerunRecorder.log_hypotheses`, :meth:`~RerunRecorder.log_candidates`,
@@ -60,6 +71,7 @@ with :meth:`~RerunRecorder.register_extra`, or per-step callbacks with
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import uuid
 from dataclasses import dataclass, field
@@ -99,6 +111,7 @@ EST_HYPOTHESES = "estimation/hypotheses"
 EST_HYPOTHESIS_WEIGHTS = "estimation/hypothesis_weights"
 EST_CANDIDATES = "estimation/candidates"
 EST_NBV = "estimation/nbv"
+EST_CANDIDATE_SCORES = "estimation/candidate_scores"
 TRK_TRAJECTORIES = "tracking/trajectories"
 TRK_TARGET = "tracking/target"
 TRK_METRICS = "tracking/metrics"
@@ -106,6 +119,11 @@ TRK_EVENTS = "tracking/events"
 TRK_HORIZON = "tracking/horizon"
 TRK_TAIL = "tracking/tail"
 TRK_OBSERVATION = "tracking/observation"
+ASM_METRICS = "assembly/metrics"
+ASM_EVENTS = "assembly/events"
+ASM_SOCKET_ESTIMATE = "assembly/socket_estimate"
+ASM_TARGETS = "assembly/targets"
+ASM_TRAJECTORIES = "assembly/trajectories"
 
 WEB_PORT = 9090
 
@@ -113,16 +131,28 @@ FEASIBLE_COLOR = (40, 200, 60, 255)
 NBV_COLOR = (255, 220, 0, 255)
 HORIZON_COLOR = (190, 80, 255, 255)
 TAIL_COLOR = (255, 255, 255, 255)
+#: opacity of the hypothesis meshes (0-255): the true part shows through them
+HYPOTHESIS_ALPHA = 110
 
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    """What gets logged.
+    """What gets logged, and how often.
 
     ``render_size``: resolution of the renders the recorder makes itself (the world camera;
-    in tracking also the wrist camera; the estimation env's wrist images are the observation's
-    own). ``cameras``: which of ``"wrist"`` / ``"world"`` to log. ``image_every``: log camera
-    images every k-th step (poses are logged every step). ``depth`` / ``mask``: log those images.
+    in tracking and in the peg-in-hole insertion also the wrist camera; the estimation env's wrist
+    images are the observation's own). ``cameras``: which of ``"wrist"`` / ``"world"`` to log.
+    ``image_every``: log RGB images every k-th step (poses are logged every step).
+    ``depth`` / ``mask``: log those images at all. ``depth_every``: log depth every k-th step
+    (``None``: every view in estimation, where each step is a new view, and every 10th control
+    step in tracking and in the insertion); ``mask_every``: the same for the mask (``None``:
+    with the depth). Every image is also logged at the reset and at the episode's last step.
+    ``jpeg_quality``: of the logged RGB images (rerun's ``Image.compress()``; ``None``: the
+    scene config's). ``compress_depth``: depth as lossless 16-bit PNG (``DepthImage.compress()``,
+    millimetres) instead of a raw buffer.
+
+    With the defaults a 200-step tracking episode at 320x240 is a few MB (raw depth and masks
+    every step made it ~34 MB).
     """
 
     render_size: tuple[int, int] = (320, 240)
@@ -130,7 +160,24 @@ class RecorderConfig:
     image_every: int = 1
     depth: bool = True
     mask: bool = True
+    depth_every: int | None = None
+    mask_every: int | None = None
+    jpeg_quality: int | None = None
+    compress_depth: bool = True
     scene: SceneConfig = field(default_factory=SceneConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("image_every", "depth_every", "mask_every"):
+            v = getattr(self, name)
+            if v is not None and int(v) < 1:
+                raise ValueError(f"RecorderConfig.{name} must be >= 1 (or None for the default), got {v}")
+        if self.jpeg_quality is not None and not 1 <= int(self.jpeg_quality) <= 100:
+            raise ValueError(f"RecorderConfig.jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+
+    @property
+    def quality(self) -> int:
+        """The JPEG quality in use."""
+        return int(self.jpeg_quality if self.jpeg_quality is not None else self.scene.jpeg_quality)
 
 
 @dataclass
@@ -159,6 +206,21 @@ class VizSource(Protocol):
 
 
 # ----------------------------------------------------------------------------- helpers
+#: Chunk batching of a recording that only goes to a file: rerun's default (a chunk every 200 ms)
+#: suits a live viewer; for a file, a chunk per entity every few seconds of logging halves the
+#: .rrd (each chunk carries its own schema and index columns).
+FILE_FLUSH_TICK_S = 10.0
+FILE_FLUSH_NUM_BYTES = 16 * 1024 * 1024
+
+
+def file_batcher_config() -> rr.ChunkBatcherConfig | None:
+    """The batcher for a file-only recording (``None``, rerun's own, when ``RERUN_FLUSH_TICK_SECS``
+    or ``RERUN_FLUSH_NUM_BYTES`` is set: the user's settings win)."""
+    if os.environ.get("RERUN_FLUSH_TICK_SECS") or os.environ.get("RERUN_FLUSH_NUM_BYTES"):
+        return None
+    return rr.ChunkBatcherConfig(flush_tick=FILE_FLUSH_TICK_S, flush_num_bytes=FILE_FLUSH_NUM_BYTES)
+
+
 def as_pose(p: Any) -> NDArray[np.float64]:
     """A 4x4 pose from a 4x4 matrix or a 9-vector ``[x, y, z, r6d]``."""
     a = np.asarray(p, dtype=float)
@@ -204,16 +266,19 @@ def default_blueprint(kind: str, cameras: Sequence[str] = ("wrist", "world")) ->
             rrb.Spatial2DView(origin=origin, contents=["$origin/depth"], name=f"{name} depth"),
             name=f"{name} camera",
         ))
-    metrics_root = {"estimation": EST_METRICS, "tracking": TRK_METRICS}.get(kind)
+    families = {"estimation": ("estimation",), "tracking": ("tracking",),
+                "assembly": ("estimation", "assembly")}.get(kind, ())
     plots: list[Any] = []
-    if metrics_root is not None:
-        plots.append(rrb.TimeSeriesView(origin=metrics_root, name=f"{kind} metrics"))
+    for fam in families:
+        plots.append(rrb.TimeSeriesView(origin=f"{fam}/metrics", name=f"{fam} metrics"))
     plots.append(rrb.TimeSeriesView(origin="episode", name="reward"))
-    plots.append(rrb.TextLogView(origin="/", contents=["+ episode/events", f"+ {kind}/events"], name="events"))
-    if kind == "estimation":
+    plots.append(rrb.TextLogView(origin="/", contents=["+ episode/events"] + [f"+ {f}/events" for f in families],
+                                 name="events"))
+    if "estimation" in families:
         plots.append(rrb.BarChartView(origin=EST_HYPOTHESIS_WEIGHTS, name="hypothesis weights"))
-    view3d = rrb.Spatial3DView(origin="/", contents=["+ world/**", "+ estimation/**", "+ tracking/**"],
-                               name="workcell")
+        plots.append(rrb.BarChartView(origin=EST_CANDIDATE_SCORES, name="candidate scores S"))
+    view3d = rrb.Spatial3DView(origin="/", contents=["+ world/**", "+ estimation/**", "+ tracking/**",
+                                                     "+ assembly/**"], name="workcell")
     return rrb.Blueprint(
         rrb.Horizontal(
             view3d,
@@ -240,36 +305,55 @@ class _EpisodeLogger:
     def on_step(self, ev: StepEvent) -> None:
         raise NotImplementedError
 
+    #: default ``depth_every`` of this env family (``RecorderConfig.depth_every=None``)
+    default_depth_every = 10
+
+    def _due(self, ev: StepEvent, every: int) -> bool:
+        return ev.kind == "reset" or ev.terminated or ev.truncated or ev.step % max(1, int(every)) == 0
+
     def images_due(self, ev: StepEvent) -> bool:
-        return ev.kind == "reset" or ev.terminated or ev.truncated or ev.step % max(1, self.r.config.image_every) == 0
+        """Log RGB images at this event (``RecorderConfig.image_every``)."""
+        return self._due(ev, self.r.config.image_every)
+
+    def depth_due(self, ev: StepEvent) -> bool:
+        """Log depth at this event (``RecorderConfig.depth`` and ``depth_every``)."""
+        cfg = self.r.config
+        return cfg.depth and self._due(ev, cfg.depth_every or self.default_depth_every)
+
+    def mask_due(self, ev: StepEvent) -> bool:
+        """Log the mask at this event (``RecorderConfig.mask`` and ``mask_every``)."""
+        cfg = self.r.config
+        return cfg.mask and self._due(ev, cfg.mask_every or cfg.depth_every or self.default_depth_every)
 
     def camera_ids(self) -> dict[str, int]:
         ids = self.r.ids
         return {"wrist": int(ids.wrist_cam), "world": int(ids.world_cam)}
 
-    def log_rendered_camera(self, name: str, cam: int, images: bool) -> None:
+    def log_rendered_camera(self, name: str, cam: int, ev: StepEvent) -> None:
         r = self.r
         cfg = r.config
-        if not images:
+        rgb_due, depth_due, mask_due = self.images_due(ev), self.depth_due(ev), self.mask_due(ev)
+        if not (rgb_due or depth_due or mask_due):
             w, h = cfg.render_size
             r.scene.log_frustum(camera_path(name), mujoco_camera_pose(r.model, r.data, cam),
                                 camera_intrinsics(r.model, cam, w, h))
             return
         K, rgb, depth, mask = render_camera(r.renderer, r.model, r.data, cam, cfg.render_size, r.object_geoms,
-                                            depth=cfg.depth, mask=cfg.mask)
-        r.scene.log_camera(name, mujoco_camera_pose(r.model, r.data, cam), K, rgb=rgb, depth=depth, mask=mask)
+                                            depth=depth_due, mask=mask_due)
+        r.scene.log_camera(name, mujoco_camera_pose(r.model, r.data, cam), K, rgb=rgb if rgb_due else None,
+                           depth=depth, mask=mask, compress_depth=cfg.compress_depth)
 
     def log_cameras(self, ev: StepEvent, skip: Sequence[str] = ()) -> None:
-        due = self.images_due(ev)
         for name, cam in self.camera_ids().items():
             if name in self.r.config.cameras and name not in skip:
-                self.log_rendered_camera(name, cam, due)
+                self.log_rendered_camera(name, cam, ev)
 
 
 class _EstimationLogger(_EpisodeLogger):
     """``ActivePose/Estimation-v0``: observation images, the estimate, IK outcome, final score."""
 
     kind = "estimation"
+    default_depth_every = 1  # each step is a new view
 
     def __init__(self, rec: "RerunRecorder"):
         super().__init__(rec)
@@ -291,10 +375,11 @@ class _EstimationLogger(_EpisodeLogger):
         h, w = np.asarray(obs["rgb"]).shape[:2]
         K = CameraIntrinsics(w, h, float(Km[0, 0]), float(Km[1, 1]), float(Km[0, 2]), float(Km[1, 2]))
         if "wrist" in r.config.cameras:
-            if self.images_due(ev):
-                r.scene.log_camera("wrist", T_world_cam, K, rgb=obs["rgb"],
-                                   depth=obs["depth"] if r.config.depth else None,
-                                   mask=obs["mask"] if r.config.mask else None)
+            rgb_due, depth_due, mask_due = self.images_due(ev), self.depth_due(ev), self.mask_due(ev)
+            if rgb_due or depth_due or mask_due:
+                r.scene.log_camera("wrist", T_world_cam, K, rgb=obs["rgb"] if rgb_due else None,
+                                   depth=obs["depth"] if depth_due else None,
+                                   mask=obs["mask"] if mask_due else None, compress_depth=r.config.compress_depth)
             else:
                 r.scene.log_frustum(camera_path("wrist"), T_world_cam, K)
         self.camera_positions.append(T_world_cam[:3, 3].copy())
@@ -306,7 +391,8 @@ class _EstimationLogger(_EpisodeLogger):
         self.camera_positions = []
         self.log_wrist(ev)
         self.log_cameras(ev, skip=("wrist",))
-        for path in (EST_REQUEST, ESTIMATE, EST_CANDIDATES, EST_HYPOTHESES, EST_NBV):
+        for path in (EST_REQUEST, ESTIMATE, EST_CANDIDATES, EST_HYPOTHESES, EST_NBV, EST_CANDIDATE_SCORES,
+                     EST_HYPOTHESIS_WEIGHTS):
             self.r.scene.clear(path)
         self.r.forget_shown()
         self.metric("nbv_remaining", float(ev.obs["nbv_remaining"]))
@@ -395,7 +481,7 @@ class _TrackingLogger(_EpisodeLogger):
         self.log_cameras(ev)
         if "pixels" in obs and "wrist" in obs["pixels"] and self.images_due(ev):
             r.rec.log(f"{TRK_OBSERVATION}/wrist", rr.Image(obs["pixels"]["wrist"]).compress(
-                jpeg_quality=r.config.scene.jpeg_quality))
+                jpeg_quality=r.scene.config.jpeg_quality))
         es = np.asarray(obs["environment_state"], dtype=float)
         valid = bool(es[9] > 0.5)
         T_est = r.T_world_base @ vec9_to_pose(es[:9])
@@ -451,13 +537,147 @@ class _TrackingLogger(_EpisodeLogger):
                 level=rr.TextLogLevel.INFO))
 
 
+class _AssemblyLogger(_EstimationLogger):
+    """``ActivePose/PegInHole-v0``: phase 1 as ``Estimation-v0``; the hand-over (grasp, carry,
+    tracking view) as events; phase 2 (insertion) with the tracked peg and socket, the camera
+    and TCP targets, contact force and seat metrics."""
+
+    kind = "assembly"
+
+    def __init__(self, rec: "RerunRecorder"):
+        super().__init__(rec)
+        self.traj: dict[str, list[NDArray]] = {}
+        self._valid = True
+
+    def asm_metric(self, name: str, value: Any) -> None:
+        if value is None:
+            return
+        self.r.rec.log(f"{ASM_METRICS}/{name}", rr.Scalars(float(value)))
+
+    def event(self, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+        self.r.rec.log(ASM_EVENTS, rr.TextLog(text, level=level))
+
+    def on_reset(self, ev: StepEvent) -> None:
+        for path in (ASM_SOCKET_ESTIMATE, ASM_TARGETS, ASM_TRAJECTORIES):
+            self.r.scene.clear(path)
+        self.traj = {}
+        self._valid = True
+        super().on_reset(ev)
+        self.event(f"reset: estimation phase; socket in the world camera's view: "
+                   f"{ev.info.get('socket_in_world_view', '?')}")
+
+    def on_step(self, ev: StepEvent) -> None:
+        a = ev.action
+        estimation_action = isinstance(a, Mapping) and "object_pose" in a
+        if self.r.unwrapped_env.phase == "estimate":  # still estimating: Estimation-v0's logging
+            super().on_step(ev)
+            return
+        if estimation_action:  # the stop that handed the estimate over (grasp, carry)
+            self._handover(ev)
+        else:
+            self._insert_step(ev)
+        self._insert_common(ev)
+
+    def _grow(self, name: str, p: NDArray, color: tuple[int, int, int, int]) -> None:
+        pts = self.traj.setdefault(name, [])
+        pts.append(np.asarray(p, dtype=float).copy())
+        arch = rr.LineStrips3D([np.array(pts)], colors=[color], radii=0.0015) if len(pts) >= 2 else \
+            rr.Points3D(np.array(pts), colors=[color], radii=0.003)
+        self.r.rec.log(f"{ASM_TRAJECTORIES}/{name}", arch)
+
+    def _handover(self, ev: StepEvent) -> None:
+        r, info = self.r, ev.info
+        r.scene.log_object(ESTIMATE, r.T_world_base @ as_pose(ev.action["object_pose"]), ESTIMATE_COLOR)
+        for path in (EST_REQUEST, EST_CANDIDATES, EST_NBV):
+            r.scene.clear(path)
+        est = info.get("estimation") or {}
+        if est:
+            for key, name in (("trans_mm", "trans_error_mm"), ("rot_deg", "rot_error_deg"),
+                              ("sym_trans_mm", "sym_trans_error_mm"), ("sym_rot_deg", "sym_rot_error_deg")):
+                if key in est:
+                    self.metric(name, est[key])
+            self.metric("success", 1.0 if est.get("is_success") else 0.0)
+            r.rec.log(EST_EVENTS, rr.TextLog(
+                f"step {ev.step}: estimate handed over: {'SUCCESS' if est.get('is_success') else 'failure'}; error "
+                f"{est.get('trans_mm', float('nan')):.1f} mm, {est.get('rot_deg', float('nan')):.1f} deg after "
+                f"{est.get('nbv_count', 0)} views", level=rr.TextLogLevel.INFO if est.get("is_success")
+                else rr.TextLogLevel.WARN))
+        g = info.get("grasp") or {}
+        if g:
+            self.event(f"step {ev.step}: grasp {'ok' if g.get('ok') else 'FAILED'}"
+                       + (f" ({g['reason']})" if g.get("reason") else "")
+                       + (f"; in hand {g['grasp_error_mm']:.1f} mm / {g['grasp_error_deg']:.1f} deg off the plan"
+                          if g.get("grasp_error_mm") is not None and g.get("grasp_error_deg") is not None else "")
+                       + ("; WRONG grasp pose" if g.get("wrong_pose") else ""),
+                       rr.TextLogLevel.INFO if g.get("ok") and not g.get("wrong_pose") else rr.TextLogLevel.WARN)
+        tv = info.get("tracking_view") or {}
+        if tv:
+            self.event(f"step {ev.step}: tracking view: socket visibility "
+                       f"{tv.get('socket_visibility', float('nan')):.2f}" + (f", {tv['order']}" if tv.get("order") else ""))
+        self.event(f"step {ev.step}: insertion phase starts")
+
+    def _insert_step(self, ev: StepEvent) -> None:
+        r, a, info = self.r, ev.action, ev.info
+        for key in ("camera", "tcp"):
+            if isinstance(a, Mapping) and key in a:
+                r.rec.log(f"{ASM_TARGETS}/{key}", pose_transform(r.T_world_base @ as_pose(a[key])),
+                          rr.TransformAxes3D(0.04))
+        held = (info.get("ik") or {}).get("camera", "")
+        if isinstance(held, str) and held.startswith("held"):
+            self.event(f"step {ev.step}: camera {held}", rr.TextLogLevel.WARN)
+
+    def _insert_common(self, ev: StepEvent) -> None:
+        r, obs, info = self.r, ev.obs, ev.info
+        self.log_cameras(ev)
+        es = np.asarray(obs["environment_state"], dtype=float)
+        ss = np.asarray(obs["socket_state"], dtype=float)
+        valid = bool(es[9] > 0.5)
+        T_peg = r.T_world_base @ vec9_to_pose(es[:9])
+        r.scene.log_object(ESTIMATE, T_peg, ESTIMATE_COLOR if valid else INVALID_COLOR)
+        T_sock = r.T_world_base @ vec9_to_pose(ss[:9])
+        sock_valid = bool(ss[9] > 0.5)
+        r.rec.log(ASM_SOCKET_ESTIMATE, pose_transform(T_sock), rr.TransformAxes3D(0.05))
+        r.rec.log(ASM_SOCKET_ESTIMATE + "/label", rr.Points3D(
+            [[0.0, 0.0, 0.0]], labels=["socket (tracked)" if sock_valid else "socket (not tracked)"],
+            colors=[ESTIMATE_COLOR if sock_valid else INVALID_COLOR], radii=0.004))
+        T_tcp = r.T_world_base @ vec9_to_pose(np.asarray(obs["tcp_pose"], dtype=float))
+        self._grow("tcp", T_tcp[:3, 3], CAMERA_COLOR)
+        if valid:
+            self._grow("peg_estimate", T_peg[:3, 3], ESTIMATE_COLOR)
+        T_true = info.get("privileged", {}).get("T_base_obj")
+        if T_true is not None:
+            self._grow("peg", (r.T_world_base @ np.asarray(T_true, dtype=float))[:3, 3], TRUE_COLOR)
+        self.asm_metric("force_n", float(np.asarray(obs["force"]).reshape(-1)[0]))
+        self.asm_metric("peak_force_n", info.get("peak_force"))
+        seat = info.get("seat") or {}
+        for key in ("insertion_mm", "lateral_mm", "tilt_deg", "yaw_deg"):
+            self.asm_metric(key, seat.get(key))
+        self.asm_metric("pose_valid", 1.0 if valid else 0.0)
+        self.asm_metric("socket_valid", 1.0 if sock_valid else 0.0)
+        if "visible_fraction" in info:
+            self.asm_metric("visible_fraction", info["visible_fraction"])
+        if valid != self._valid:
+            self.event(f"step {ev.step}: peg tracker {'valid again' if valid else 'invalid'}",
+                       rr.TextLogLevel.INFO if valid else rr.TextLogLevel.WARN)
+            self._valid = valid
+        if ev.terminated or ev.truncated:
+            ok = bool(info.get("is_success"))
+            cause = info.get("failure_cause")
+            self.asm_metric("success", 1.0 if ok else 0.0)
+            self.event(f"step {ev.step}: {'SEATED (success)' if ok else f'failure: {cause}'}"
+                       + (f" (insertion outcome: {info['insertion_outcome']})" if info.get("insertion_outcome") else "")
+                       + f"; insertion {seat.get('insertion_mm', float('nan')):.1f} mm, peak force "
+                         f"{float(info.get('peak_force', 0.0)):.1f} N",
+                       rr.TextLogLevel.INFO if ok else rr.TextLogLevel.ERROR)
+
+
 # ----------------------------------------------------------------------------- the wrapper
 class RerunRecorder(gym.Wrapper):
     """Record every ``reset``/``step`` of an ActivePose env to rerun (see the module docstring).
 
     Args:
-        env: an ``ActivePose/Estimation-v0`` or ``ActivePose/Track*-v0`` env, wrapped or not
-            (anything else raises ``TypeError``).
+        env: an ``ActivePose/Estimation-v0``, ``ActivePose/Track*-v0`` or ``ActivePose/PegInHole-v0``
+            env, wrapped or not (anything else raises ``TypeError``).
         path: ``.rrd`` file to write.
         spawn: start a native rerun viewer and stream to it (can be combined with ``path``).
         serve: serve the recording over gRPC and a web viewer (``serve_url`` / ``web_url``);
@@ -479,20 +699,28 @@ class RerunRecorder(gym.Wrapper):
         from ..envs.estimation import EstimationEnv
         from ..envs.tracking import TrackingEnv
 
+        try:
+            from ..envs.peg_in_hole import PegInHoleEnv
+        except ImportError:  # without it no PegInHoleEnv can exist: the other envs still record
+            PegInHoleEnv = None  # type: ignore[assignment,misc]
+
         u = env.unwrapped
-        if isinstance(u, EstimationEnv):
-            self._logger: _EpisodeLogger = _EstimationLogger(self)
+        if PegInHoleEnv is not None and isinstance(u, PegInHoleEnv):
+            self._logger: _EpisodeLogger = _AssemblyLogger(self)
+        elif isinstance(u, EstimationEnv):
+            self._logger = _EstimationLogger(self)
         elif isinstance(u, TrackingEnv):
             self._logger = _TrackingLogger(self)
         else:
-            raise TypeError(f"RerunRecorder records ActivePose envs (EstimationEnv, TrackingEnv), "
+            raise TypeError(f"RerunRecorder records ActivePose envs (EstimationEnv, TrackingEnv, PegInHoleEnv), "
                             f"not {type(u).__name__}")
         self.kind = self._logger.kind
         self.config = config
         self.model = u.model
         self.ids = u.workcell.ids
         self.path = None if path is None else os.fspath(path)
-        self.rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()),
+                                      batcher_config=file_batcher_config() if not (spawn or serve) else None)
         self.serve_url: str | None = None
         self.web_url: str | None = None
         cams = [c for c in config.cameras if c in self._logger.camera_ids()]
@@ -505,7 +733,8 @@ class RerunRecorder(gym.Wrapper):
 
         self.object_geoms = np.asarray(self.ids.object_geoms)
         self.T_world_base = np.asarray(u.T_world_base, dtype=float)
-        self.scene = SceneLogger(self.rec, self.model, config.scene, object_body=int(self.ids.object_body),
+        self.scene = SceneLogger(self.rec, self.model, dataclasses.replace(config.scene, jpeg_quality=config.quality),
+                                 object_body=int(self.ids.object_body),
                                  object_geoms=[int(self.ids.object_visual_geom)])
         self.scene.log_static(u.data)
 
@@ -569,7 +798,7 @@ class RerunRecorder(gym.Wrapper):
     def wrist_intrinsics(self) -> CameraIntrinsics:
         """The wrist camera's intrinsics at the env's native resolution."""
         u = self.env.unwrapped
-        return u.intrinsics if self.kind == "estimation" else u.wrist_K_full
+        return u.intrinsics if self.kind in ("estimation", "assembly") else u.wrist_K_full
 
     def _set_time(self) -> None:
         self.rec.set_time("step", sequence=self._step)
@@ -686,13 +915,19 @@ class RerunRecorder(gym.Wrapper):
                             "a number, a string or a mapping of those")
 
     def log_hypotheses(self, poses: Sequence[Any], weights: Sequence[float], *, entropy: float | None = None,
-                       p_amb: float | None = None, frame: str = "base", labels: Sequence[str] | None = None) -> None:
-        """Top-N pose hypotheses: meshes at ``estimation/hypotheses/<i>`` coloured by weight
-        (blue low, red high), a bar chart of the weights and the scalars entropy / p_amb."""
+                       p_amb: float | None = None, frame: str = "base", labels: Sequence[str] | None = None,
+                       alpha: int = HYPOTHESIS_ALPHA) -> None:
+        """Top-N pose hypotheses: translucent meshes at ``estimation/hypotheses/<i>`` coloured by
+        weight (blue low, red high; ``alpha`` 0-255 the opacity), labelled with their weight, a bar
+        chart of the weights and the scalars ``entropy``, ``p_amb`` and ``top_weight``
+        (``estimation/metrics/...``), so the posterior can be followed over the episode."""
         w = np.asarray(weights, dtype=float).reshape(-1)
         if len(poses) != len(w):
             raise ValueError(f"{len(poses)} poses but {len(w)} weights")
+        if labels is not None and len(labels) != len(w):
+            raise ValueError(f"{len(labels)} labels for {len(w)} hypotheses")
         colors = score_colors(w)
+        colors[:, 3] = int(np.clip(alpha, 0, 255))
         for i, (T, c) in enumerate(zip(poses, colors)):
             lab = labels[i] if labels is not None else f"#{i} w={w[i]:.2f}"
             self.scene.log_object(f"{EST_HYPOTHESES}/{i}", self._to_world(T, frame), _tup(c), label=lab)
@@ -707,28 +942,42 @@ class RerunRecorder(gym.Wrapper):
             self.rec.log(f"{EST_METRICS}/p_amb", rr.Scalars(float(p_amb)))
         if len(w):
             self.rec.log(f"{EST_METRICS}/top_weight", rr.Scalars(float(w.max())))
+            self.rec.log(f"{EST_METRICS}/n_hypotheses", rr.Scalars(float(len(w))))
 
     def log_candidates(self, poses: Sequence[Any], scores: Sequence[float], *, chosen: int | None = None,
                        imagined: Sequence[NDArray | None] | None = None, intrinsics: CameraIntrinsics | None = None,
-                       frame: str = "base") -> None:
+                       frame: str = "base", labels: Sequence[str] | None = None) -> None:
         """Candidate camera views: frustums at ``estimation/candidates/<j>`` coloured by the
-        score S (blue low, red high) and labelled with it; ``imagined[j]`` (an HxWx3 RGB or
-        HxW depth image) is shown in frustum j; ``chosen`` also logs :meth:`log_nbv`."""
+        score S (blue low, red high) and labelled with it (or ``labels[j]``); ``imagined[j]`` (an
+        HxWx3 RGB or HxW depth image, or ``None``) is shown in frustum j at
+        ``.../image/imagined``; ``chosen`` also logs :meth:`log_nbv`. The scores are also logged
+        as a bar chart at ``estimation/candidate_scores``."""
         s = np.asarray(scores, dtype=float).reshape(-1)
         if len(poses) != len(s):
             raise ValueError(f"{len(poses)} poses but {len(s)} scores")
+        if imagined is not None and len(imagined) != len(s):
+            raise ValueError(f"{len(imagined)} imagined views for {len(s)} candidates")
+        if labels is not None and len(labels) != len(s):
+            raise ValueError(f"{len(labels)} labels for {len(s)} candidates")
         K0 = intrinsics or self.wrist_intrinsics()
         colors = score_colors(s)
         for j, (T, c) in enumerate(zip(poses, colors)):
             img = None if imagined is None else imagined[j]
             K = K0 if img is None else K0.scaled(np.asarray(img).shape[1], np.asarray(img).shape[0])
             path = f"{EST_CANDIDATES}/{j}"
-            ip = self.scene.log_frustum(path, self._to_world(T, frame), K, color=_tup(c), label=f"S={s[j]:.3f}")
+            label = labels[j] if labels is not None else f"S={s[j]:.3f}"
+            ip = self.scene.log_frustum(path, self._to_world(T, frame), K, color=_tup(c), label=label)
             if img is not None:
                 a = np.asarray(img)
-                self.rec.log(ip + "/imagined", rr.Image(a).compress(jpeg_quality=self.config.scene.jpeg_quality)
+                self.rec.log(ip + "/imagined", rr.Image(a).compress(jpeg_quality=self.scene.config.jpeg_quality)
                              if a.ndim == 3 else rr.DepthImage(a, meter=1.0))
+            else:
+                self.rec.log(ip + "/imagined", rr.Clear(recursive=False))
         self._clear_beyond(EST_CANDIDATES, len(s))
+        if len(s) >= 2:
+            self.rec.log(EST_CANDIDATE_SCORES, rr.BarChart(s))
+        else:
+            self.rec.log(EST_CANDIDATE_SCORES, rr.Clear(recursive=False))
         if chosen is not None:
             self.log_nbv(poses[chosen], frame=frame, score=float(s[chosen]))
 
@@ -753,8 +1002,9 @@ class RerunRecorder(gym.Wrapper):
 
 __all__ = [
     "RerunRecorder", "RecorderConfig", "StepEvent", "VizSource", "default_blueprint", "score_colors",
-    "as_pose", "as_positions",
+    "as_pose", "as_positions", "file_batcher_config",
     "ESTIMATE", "EPISODE_EVENTS", "EST_METRICS", "EST_EVENTS", "EST_REQUEST", "EST_CAMERA_PATH", "EST_HYPOTHESES",
-    "EST_HYPOTHESIS_WEIGHTS", "EST_CANDIDATES", "EST_NBV", "TRK_TRAJECTORIES", "TRK_TARGET", "TRK_METRICS",
-    "TRK_EVENTS", "TRK_HORIZON", "TRK_TAIL", "TRK_OBSERVATION",
+    "EST_HYPOTHESIS_WEIGHTS", "EST_CANDIDATES", "EST_CANDIDATE_SCORES", "EST_NBV", "TRK_TRAJECTORIES", "TRK_TARGET", "TRK_METRICS",
+    "TRK_EVENTS", "TRK_HORIZON", "TRK_TAIL", "TRK_OBSERVATION", "ASM_METRICS", "ASM_EVENTS", "ASM_SOCKET_ESTIMATE",
+    "ASM_TARGETS", "ASM_TRAJECTORIES",
 ]

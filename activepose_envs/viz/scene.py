@@ -11,7 +11,8 @@ Everything spatial is logged in the world (table) frame, z up:
   links are ``world/bodies/sensing/link0`` ... and the manipulation arm's ``world/bodies/manip/...``.
 * ``world/cameras/<name>`` — the camera's OpenCV pose (``T_world_cam``);
   ``world/cameras/<name>/image`` — its :class:`rerun.Pinhole` (``camera_xyz=RDF``) with the
-  images ``rgb`` (JPEG), ``depth`` (uint16 millimetres) and ``mask`` (segmentation, 1 = object).
+  images ``rgb`` (JPEG), ``depth`` (uint16 millimetres, lossless PNG) and ``mask`` (segmentation,
+  1 = object).
 * Object poses (:meth:`SceneLogger.log_object`): the object's own mesh at any pose and colour,
   e.g. the agent's estimate at ``world/object/estimate`` next to the true pose (the ``object``
   body, coloured :data:`TRUE_COLOR`).
@@ -23,6 +24,7 @@ clustering on a ``mesh_cell`` grid; the object's mesh is always logged exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import mujoco
 import numpy as np
@@ -229,11 +231,13 @@ class SceneLogger:
     """Logs one compiled model to a :class:`rerun.RecordingStream` (see the module docstring).
 
     ``object_body`` (optional) is drawn in :data:`TRUE_COLOR` and its exact mesh is kept for
-    :meth:`log_object`.
+    :meth:`log_object`. ``skip_bodies`` are not drawn at all (e.g. bodies whose poses a replay
+    does not know).
     """
 
     def __init__(self, rec: rr.RecordingStream, model: mujoco.MjModel, config: SceneConfig = SceneConfig(),
-                 object_body: int | None = None, object_geoms: list[int] | None = None):
+                 object_body: int | None = None, object_geoms: list[int] | None = None,
+                 skip_bodies: Sequence[int] = ()):
         self.rec = rec
         self.model = model
         self.config = config
@@ -250,6 +254,8 @@ class SceneLogger:
                 self._meshes[b] = mesh
         if object_body is not None:
             self._object_mesh = self._meshes.get(object_body)
+        for b in skip_bodies:  # not drawn as bodies (their poses are unknown); the object mesh stays usable
+            self._meshes.pop(int(b), None)
         self.moving_bodies = [b for b in self._meshes if not is_fixed_body(model, b)]
 
     @property
@@ -314,14 +320,19 @@ class SceneLogger:
 
     def log_camera(self, name: str, T_world_cam: NDArray, K: CameraIntrinsics, *,
                    rgb: NDArray | None = None, depth: NDArray | None = None, mask: NDArray | None = None,
-                   color: tuple[int, int, int, int] = CAMERA_COLOR) -> None:
-        """Pose, pinhole and (any of) the images of one camera under ``world/cameras/<name>``."""
+                   color: tuple[int, int, int, int] = CAMERA_COLOR, compress_depth: bool = True) -> None:
+        """Pose, pinhole and (any of) the images of one camera under ``world/cameras/<name>``.
+
+        RGB is JPEG-compressed (``SceneConfig.jpeg_quality``); depth is uint16 millimetres,
+        as a lossless PNG (:class:`rerun.EncodedDepthImage`) with ``compress_depth`` or a raw
+        :class:`rerun.DepthImage` buffer without."""
         img = self.log_frustum(camera_path(name), T_world_cam, K, color=color)
         if rgb is not None:
             jpeg = rr.Image(np.ascontiguousarray(rgb)).compress(jpeg_quality=self.config.jpeg_quality)
             self.rec.log(img + "/rgb", jpeg)
         if depth is not None:
-            self.rec.log(img + "/depth", rr.DepthImage(depth_to_mm(depth), meter=1000.0))
+            d = rr.DepthImage(depth_to_mm(depth), meter=1000.0)
+            self.rec.log(img + "/depth", d.compress() if compress_depth else d)
         if mask is not None:
             self.rec.log(img + "/mask", rr.SegmentationImage(np.asarray(mask, dtype=np.uint8), opacity=0.4))
 

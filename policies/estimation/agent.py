@@ -177,6 +177,9 @@ class CandidateScore:
     score: float  # S_j
     visible: bool
     imagined: NDArray[np.uint8] | None = None  # the imagined object-centred crop (for inspection)
+    #: why the candidate scored as unseen (H = p = 1), for inspection: "lost direction",
+    #: "path blocked", "occluded 0.62", "out of view"; "" when it was seen
+    unseen: str = ""
 
 
 @dataclass
@@ -335,21 +338,58 @@ class NBVAgent:
         return self._move(rec.candidates[rec.chosen].T_base_cam, rec.T_base_obj)
 
     def viz_extras(self):
-        """For :class:`~activepose_envs.viz.RerunRecorder` (``activepose-inspect``): the last
-        view's hypotheses (+ entropy, p_amb) and its scored candidates with imagined crops."""
+        """For :class:`~activepose_envs.viz.RerunRecorder` (``activepose-inspect``), after each
+        :meth:`act`: the current view's hypotheses (the episode posterior where the agent keeps
+        one; poses, weights, the entropy it acts on, ``p_amb``), its scored candidates (frustums
+        coloured by ``S``, labelled with ``S``, ``H`` and ``p_amb`` or why they count as unseen,
+        with their imagined crops) and the chosen view, the view's own entropy as a scalar and a
+        line of text with the decision. Reads :attr:`trace` only."""
         if not self.trace.views:
             return
         v = self.trace.views[-1]
-        hyp = v.posterior if v.posterior is not None and v.posterior.valid else v.hypotheses
-        if hyp is not None and hyp.valid:  # the episode posterior where the agent keeps one
-            T_cam = v.T_base_cam
-            yield "hypotheses", {"poses": [T_cam @ P for P in hyp.poses], "weights": hyp.weights,
-                                 "entropy": v.entropy, "p_amb": None if np.isnan(v.p_amb) else v.p_amb}
+        key = (len(self.trace.views), self.trace.rejected_moves)
+        retry = getattr(self, "_viz_key", None) is not None and self._viz_key[0] == key[0] and self._viz_key != key
+        self._viz_key = key
+        post = v.posterior is not None and v.posterior.valid
+        hyp = v.posterior if post else v.hypotheses
+        p_amb = None if np.isnan(v.p_amb) else float(v.p_amb)
+        if hyp is not None and hyp.valid:
+            w = np.asarray(hyp.weights, dtype=float)
+            yield "hypotheses", {"poses": [v.T_base_cam @ P for P in hyp.poses], "weights": w,
+                                 "entropy": float(v.entropy), "p_amb": p_amb,
+                                 "labels": [f"#{i} w={wi:.2f}" for i, wi in enumerate(w)]}
+        if not np.isnan(v.view_entropy):
+            yield "estimation/metrics", {"view_entropy": float(v.view_entropy)}
         if v.candidates:
             scores = [0.0 if np.isnan(c.score) else c.score for c in v.candidates]
+            labels = []
+            for j, c in enumerate(v.candidates):
+                if np.isnan(c.score):
+                    lab = f"#{j} (random pick)" if j == v.chosen else f"#{j}"
+                elif c.unseen or not c.visible:
+                    lab = f"#{j} S={c.score:.2f} unseen: {c.unseen or 'out of view'}"
+                else:
+                    lab = f"#{j} S={c.score:.3f} H={c.entropy:.2f} p={c.p_amb:.2f}"
+                labels.append(lab)
             yield "candidates", {"poses": [c.T_base_cam for c in v.candidates], "scores": scores,
-                                 "chosen": v.chosen, "imagined": [c.imagined for c in v.candidates]
-                                 if all(c.imagined is not None for c in v.candidates) else None}
+                                 "chosen": v.chosen, "labels": labels,
+                                 "imagined": [c.imagined for c in v.candidates]}
+        n = len(self.trace.views) - 1
+        text = (f"view {n}: {'posterior' if post else 'view'} H={v.entropy:.3f}"
+                + ("" if np.isnan(v.view_entropy) or not post else f" (this view's {v.view_entropy:.3f})")
+                + (f", p_amb={p_amb:.3f}" if p_amb is not None else "")
+                + (f", {len(hyp.weights)} hypotheses, top w={float(np.max(hyp.weights)):.2f}"
+                   if hyp is not None and hyp.valid else ", no valid estimate")
+                + f"; decision {v.decision}")
+        if v.decision == "move" and v.chosen is not None and v.candidates:
+            c = v.candidates[v.chosen]
+            text += (f" -> candidate #{v.chosen} of {len(v.candidates)}"
+                     + ("" if np.isnan(c.score) else f" (S={c.score:.3f})"))
+            if retry:
+                text += " (the env refused the previous choice)"
+        if v.lost_reason:
+            text += f"; lost move: {v.lost_reason}"
+        yield "estimation/events", text
 
     def _stop(self, T_base_obj: NDArray | None) -> dict[str, Any]:
         T = T_base_obj if T_base_obj is not None else (self._last_valid if self._last_valid is not None else np.eye(4))
@@ -527,17 +567,22 @@ class NBVAgent:
         T_best = post.best
         t0 = time.perf_counter()
         preds = []
+        unseen: list[str] = []  # why a candidate scores as unseen (inspection only)
         q_now = self._agent_qpos(obs, T_best)
         for c in candidates:
             barred = self._barred(c.T_base_cam, T_best)
+            why = "lost direction" if barred else ""
             if cfg.check_path and not barred and self.ik.path_contacts(q_now, c.q):
                 barred = True  # the straight joint path the env executes would hit something
+                why = "path blocked"
             occ = 0.0
             if cfg.max_occluded < 1.0 and not barred:
                 occ = self.occluded_fraction(c.q, T_best, c.T_base_cam, intrinsics)
             if barred or occ > cfg.max_occluded:
                 preds.append(None)
+                unseen.append(why or f"occluded {occ:.2f}")
                 continue
+            unseen.append("")
             preds.append(post.predict(im, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight))
         t1 = time.perf_counter()
         crops, owners = [], []
@@ -564,7 +609,8 @@ class NBVAgent:
                     if cfg.lam < 1 else 0.0
             crop = pr.views[0].crop if pr is not None and pr.views and pr.views[0].visible else None
             out.append(CandidateScore(np.asarray(c.T_base_cam), float(Hj), float(pj),
-                                      float(_fusion(cfg.lam, np.array(Hj), np.array(pj))), ok, crop))
+                                      float(_fusion(cfg.lam, np.array(Hj), np.array(pj))), ok, crop,
+                                      unseen=unseen[j] or ("" if ok else "out of view")))
         if timings_ms is not None:
             timings_ms.update({"posterior_predict": (t1 - t0) * 1e3, "imagined_assess": (t2 - t1) * 1e3})
         return out
@@ -631,7 +677,8 @@ class NBVAgent:
             timings_ms.update(tm)
         S = _fusion(self.config.lam, H, p)
         return [CandidateScore(np.asarray(T), float(H[i]), float(p[i]), float(S[i]), first[i].visible,
-                               first[i].crop) for i, T in enumerate(poses)]
+                               first[i].crop, unseen="" if first[i].visible else "out of view")
+                for i, T in enumerate(poses)]
 
     def _score_one(self, poses: Sequence[NDArray], T_base_obj: NDArray, intrinsics: CameraIntrinsics,
                    tm: dict[str, float]):

@@ -344,6 +344,27 @@ class DiffusionTracker:
             self._queue.extend(targets[:self.config.replan_every or self.config.executed_tail])
         return self._queue.popleft()
 
+    # --------------------------------------------------------------- inspection
+    def viz_extras(self):
+        """For :class:`~activepose_envs.viz.RerunRecorder` (``activepose-inspect``), right after
+        :meth:`act`: on a step that denoised a new horizon, ``("horizon", {"predicted": (K, 9),
+        "executed": (n, 9)})`` -- the ``K`` predicted flange poses and the targets this call
+        executes from them (the ``k_h`` prefix poses or tail targets, the first ``replan_every``
+        of them), sensing base frame; nothing on the steps in between (the last horizon stays
+        shown). Reads the tracker's state only; its decisions are unchanged."""
+        if self.last_horizon is None or getattr(self, "_viz_calls", -1) == self.n_calls:
+            return
+        self._viz_calls = self.n_calls
+        cfg = self.config
+        if cfg.execute == "prefix":
+            s = self.observation_stride
+            targets = self.last_horizon[s - 1::s][:cfg.executed_tail]
+        else:  # the path from the flange pose of the call (the newest history frame) through the tail
+            targets = receding_horizon_targets(vec9_to_pose(self._hist[-1][0]), self.last_horizon,
+                                               cfg.executed_tail, cfg.rotation_weight)
+        yield "horizon", {"predicted": np.array(self.last_horizon),
+                          "executed": np.array(targets[:cfg.replan_every or cfg.executed_tail])}
+
 
 __all__ = ["DiffusionTracker", "DiffusionTrackerConfig", "DEFAULT_CHECKPOINT", "checkpoint_digest", "medoid_costs",
            "receding_horizon_targets",
