@@ -216,3 +216,42 @@ def test_ambiguous_start_places_the_peg_lying_and_hides_its_flat():
     e.close()
     with pytest.raises(ValueError, match="placement must be one of"):
         gym.make("ActivePose/PegInHole-v0", placement="standing", disable_env_checker=True)
+
+
+def test_spaces_stay_fixed_over_the_phases_and_a_pickled_insertion_continues(env):
+    """One observation and one action space for the whole episode: ``phase`` tells the phases
+    apart, an action sampled from the space (both phases' keys) drives either phase, and an env
+    pickled mid-insertion takes the same next step as the original."""
+    import pickle
+
+    from policies.assembly.camera import BothInView as Camera
+
+    u = env.unwrapped
+    obs, info = env.reset(seed=SEED)
+    assert obs.keys() == u.observation_space.spaces.keys() and u.observation_space.contains(obs)
+    assert obs["phase"] == 0 and obs["socket_state"][9] == 0.0 and obs["force"][0] == 0.0
+    u.action_space.seed(0)
+    action = u.action_space.sample()
+    action.update(action_from_poses(obs["camera_pose"], info["privileged"]["T_base_obj"], True))
+    obs, _, terminated, _, info = env.step(action)  # the hand-over; the insert keys are ignored
+    assert not terminated and obs["phase"] == 1 and u.observation_space.contains(obs)
+    assert not obs["rgb"].any() and not obs["depth"].any()  # no wrist render in the insert phase
+    ctl, cam = PoseInsertionController(), Camera()
+    ctl.reset(obs, info)
+    cam.reset(obs, info)
+    for _ in range(3):
+        obs, *_ = env.step({"camera": cam.act(obs), "tcp": ctl.act(obs)})
+    clone = pickle.loads(pickle.dumps(u))
+    try:
+        act = {**u.action_space.sample(), "camera": cam.act(obs), "tcp": ctl.act(obs)}
+        a, b = u.step(act), clone.step(act)
+        for k in a[0]:
+            np.testing.assert_array_equal(a[0][k], b[0][k], err_msg=k)
+        assert a[1:4] == b[1:4] and a[4]["seat"] == b[4]["seat"]
+        assert a[0]["phase"] in (1, 2) and u.observation_space.contains(a[0])
+    finally:
+        clone.close()
+    bad = u.action_space.sample()
+    bad["tcp"] = np.full(9, np.nan)
+    with pytest.raises(ValueError, match="tcp"):
+        env.step(bad)

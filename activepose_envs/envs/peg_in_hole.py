@@ -1,17 +1,19 @@
 """``ActivePose/PegInHole-v0``: the paper's end-to-end case study (Table V) in simulation.
 
-One episode has two phases.
+One episode has two phases; ``obs["phase"]`` says which (0 estimate, 1 insert, 2 done).
 
 **1. Estimate** (exactly ``ActivePose/Estimation-v0``, inherited from
 :class:`~activepose_envs.envs.estimation.EstimationEnv`): the D-peg lies on the table in a
 random resting pose (lying poses only: it must be picked from above; ``placement=
 "lying_high_entropy"`` starts the camera at one of the lying poses' high-entropy canonical views
-instead, the paper's ambiguous start), the wrist camera views it; actions are ``{"camera_pose", "object_pose", "stop"}``, observations the wrist
-RGB-D dict. An estimation agent drives this phase unchanged (wrap the env in
+instead, the paper's ambiguous start), the wrist camera views it; the action's
+``camera_pose``, ``object_pose``, ``stop`` (and optional ``ambiguous``) drive it as in
+``Estimation-v0``. An estimation agent drives this phase unchanged (wrap the env in
 :class:`EstimationPhase` if the agent expects the episode to end at ``stop``).
 
-**Hand-over and grasp** (scripted, inside the ``stop`` step): the manipulation arm plans a
-top-down grasp from the *estimated* peg pose (:func:`~activepose_envs.insertion.table_grasp`),
+**Hand-over and grasp** (scripted, inside the ``stop`` step, by
+:class:`~activepose_envs.handover.HandoverPlanner`): the manipulation arm plans a top-down
+grasp from the *estimated* peg pose (:func:`~activepose_envs.insertion.table_grasp`),
 approaches, closes its fingers on the peg with real finger contacts, and once they hold
 it switches on the hand-object weld at the relative pose the fingers produced (the
 Franka hand's 70 N grip does not slip at insertion forces; soft-contact friction grips
@@ -23,16 +25,37 @@ socket's *nominal* pose (open loop, planned from the estimate; the insertion clo
 loop). The trackers are handed over from the estimate (:mod:`activepose_envs.assembly_tracker`):
 a flipped estimate gives a flipped grasp *and* a tracker locked on the flipped pose.
 
-**2. Insert**: each 0.1 s step the action is ``{"camera": (9,), "tcp": (9,)}``: the sensing
+**2. Insert**: each 0.1 s step the action's ``camera`` (9,) and ``tcp`` (9,) are the sensing
 flange target (as in the tracking envs) and the manipulation TCP target, both in the
 sensing-arm base frame as ``[x, y, z, r6d]``, executed by velocity-limited differential IK
 over 50 physics steps (a camera motion that would end in contact is not executed: the
-sensing arm holds, ``info["ik"]["camera"]`` says so). Observations: ``agent_pos`` (9, sensing flange), ``environment_state``
-(10, tracked peg pose + validity, the tracking envs' convention), ``socket_state`` (10,
-tracked socket pose + validity; before the first valid frame, the socket's nominal pose
-from the cell layout, ``socket_prior_sigma`` off), ``tcp_pose`` (9), ``force`` (1, the
-peg's contact force with the socket, as a wrist F/T sensor reads it). The trackers run on
-the wrist camera, or the world camera with ``tracker_camera="world"``.
+sensing arm holds, ``info["ik"]["camera"]`` says so). The trackers run on the wrist camera,
+or the world camera with ``tracker_camera="world"``.
+
+**Spaces** (fixed for the whole episode). The action space is one ``Dict`` of both phases'
+keys (``camera_pose``, ``object_pose``, ``stop``, ``ambiguous``; ``camera``, ``tcp``): a step
+reads the current phase's keys and ignores the others, so a dict of only that phase's keys
+works too (a missing key of the current phase, or a NaN / non-orthonormal pose, is an error
+that says so). The observation is one ``Dict``:
+
+* ``phase``: 0 estimate, 1 insert, 2 done (the step that ended the episode);
+* the wrist camera's ``rgb``, ``depth``, ``mask``, ``intrinsics``, ``camera_pose``,
+  ``joint_pos``, ``nbv_remaining`` (``Estimation-v0``'s): live in the estimate phase. In the
+  insert and done phases ``camera_pose``, ``joint_pos``, ``intrinsics`` stay live and
+  ``nbv_remaining`` keeps its value at the hand-over; ``rgb``, ``depth`` and ``mask`` are
+  zeros there (``phase`` tells them apart from a real view) unless ``insert_wrist_images=True``
+  renders them live every step. Rendering them costs ~100 ms per step at 640x480 (EGL on
+  Mesa llvmpipe, 2 cores) on top of the ~30 ms an insert step takes without them, i.e. +75-85 %
+  on a whole episode; the insertion's trackers and controllers do not read them;
+* ``agent_pos`` (9, the sensing flange ``T_base_e``), ``tcp_pose`` (9, the manipulation TCP),
+  both live in every phase; ``environment_state`` (10, tracked peg pose + validity, the
+  tracking envs' convention; in the estimate phase no peg is tracked yet: the identity pose,
+  validity 0), ``socket_state`` (10, tracked socket pose + validity; until the first valid
+  frame, and throughout the estimate phase, the socket's nominal pose from the cell layout,
+  ``socket_prior_sigma`` off, validity 0), ``force`` (1, the peg's contact force with the
+  socket, as a wrist F/T sensor reads it; 0 in the estimate phase).
+
+All poses are in the sensing-arm base frame.
 
 The episode ends when the peg is seated (success: tip within ``SeatTolerance.depth`` of
 the hole floor, aligned, peak contact force below ``SeatTolerance.max_force``), on excessive
@@ -43,12 +66,14 @@ socket without progress for ``jam_steps``, or after ``max_insert_steps``.
 ``"wrong grasp pose"`` (the peg sits in the hand more than ``grasp_tol`` off the planned
 grasp, or the grasp missed or was unreachable), ``"pose-loss"``, ``"insertion jam"`` (stuck
 in contact short of the floor, or excessive force), ``"socket out of view"`` (the socket
-was never tracked), ``"timeout"``.
+was never tracked), ``"timeout"``. A step after the episode ended returns its last
+observation again (``terminated=True``, reward 0, the action ignored); ``reset()`` starts the
+next one. The env pickles mid-episode (the copy continues the same episode).
 """
 
 from __future__ import annotations
 
-import os
+import copy
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,22 +83,20 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from ..assembly_tracker import BasinConfig, HandoverTracker
+from ..assembly_tracker import BasinConfig, HandoverTracker, TrackResult
 from ..camera import validate_image_size
 from ..geometry import axis_angle_to_matrix, invert, make_pose, mujoco_cam_to_opencv, pose_to_vec9, vec9_to_pose
-from ..grasp import HAND_TO_TCP
-from ..insertion import (SOCKET_CENTRE_HEIGHT, ContactConfig, SeatTolerance, SocketFixture, add_socket,
-                         contact_force, relative_error, seat_state, table_grasp)
+from ..handover import HandoverPlanner, stalled_in_contact, timeout_cause
+from ..insertion import ContactConfig, SeatState, SeatTolerance, SocketFixture, add_socket, seat_state
 from ..kinematics import ArmIK, IKConfig
-from ..objects import Part
-from ..objects.library import make_socket, peg_pose_in_socket
-from ..placement import PlacementSample, RandomPlacement, StablePoses
+from ..objects import Part, StablePoses
+from ..objects.library import make_socket
+from ..placement import PlacementSample, RandomPlacement
 from ..spaces import PoseVectorSpace
-from ..trajectory import JointTrajectory, follow
+from ..tracker_noise import TrackerNoise
 from ..visibility import VisibilityConfig, VisibilityModel
 from ..workcell import Workcell, WorkcellConfig, compile_workcell
 from .estimation import EstimationEnv
-from .tracking import TrackerNoise
 
 FAILURE_CAUSES = ("wrong grasp pose", "pose-loss", "insertion jam", "socket out of view", "timeout")
 
@@ -160,12 +183,26 @@ class LyingPlacement(RandomPlacement):
 PLACEMENTS = ("lying", "lying_high_entropy")
 
 
+#: ``obs["phase"]`` values, by :attr:`PegInHoleEnv.phase` name.
+PHASES = {"estimate": 0, "insert": 1, "done": 2}
+#: The action keys each phase reads (the action space holds all of them).
+ESTIMATE_ACTION_KEYS = ("camera_pose", "object_pose", "stop", "ambiguous")
+INSERT_ACTION_KEYS = ("camera", "tcp")
+#: The observation keys of the wrist images (rendered live, or zeros, in the insert phase).
+WRIST_IMAGE_KEYS = ("rgb", "depth", "mask")
+
+
 class PegInHoleEnv(EstimationEnv):
-    """Estimate, grasp and insert the D-peg (see the module docstring)."""
+    """Estimate, grasp and insert the D-peg (see the module docstring).
+
+    A thin env: the scripted hand-over (grasp, path checks, view scoring, carry) and the
+    insertion's arm motion are :class:`~activepose_envs.handover.HandoverPlanner`'s
+    (``self.planner``); the env keeps the episode (phases, trackers, termination, spaces).
+    """
 
     def __init__(self, placement: str | Any = "lying", tracker_camera: str = "wrist",
                  config: PegInHoleConfig | None = None, tracker_noise: TrackerNoise | None = None,
-                 workcell_config: WorkcellConfig | None = None, **kwargs):
+                 workcell_config: WorkcellConfig | None = None, insert_wrist_images: bool = False, **kwargs):
         if "image_size" in kwargs:  # checked before the socket is built (EstimationEnv checks it again)
             validate_image_size(kwargs["image_size"])
         if tracker_camera not in ("wrist", "world"):
@@ -180,7 +217,7 @@ class PegInHoleEnv(EstimationEnv):
         if placement == "lying":
             place = LyingPlacement()
         elif placement == "lying_high_entropy":  # the paper's ambiguous start, among the lying poses
-            from ..perception.high_entropy import HighEntropyPlacement
+            from ..placement import HighEntropyPlacement
 
             place = HighEntropyPlacement(max_axis_tilt_deg=LyingPlacement.max_axis_tilt_deg, require=None)
         else:
@@ -188,7 +225,10 @@ class PegInHoleEnv(EstimationEnv):
         wc = workcell_config or PEG_IN_HOLE_WORKCELL
         super().__init__(object="peg", placement=place, workcell_config=wc, **kwargs)
         self._init_kwargs.update(placement=placement, tracker_camera=tracker_camera, config=config,
-                                 tracker_noise=tracker_noise, workcell_config=workcell_config)
+                                 tracker_noise=tracker_noise, workcell_config=workcell_config,
+                                 insert_wrist_images=insert_wrist_images)
+        #: whether the insert phase renders the wrist images (else zeros; see the module docstring)
+        self.insert_wrist_images = bool(insert_wrist_images)
         self._init_kwargs.pop("object", None)
         self.placement_name = placement if isinstance(placement, str) else type(placement).__name__
         self.tracker_camera = tracker_camera
@@ -210,21 +250,27 @@ class PegInHoleEnv(EstimationEnv):
                                                                           self.socket.body, vis_cfg),
                                               np.eye(4)[None], self.tracker_noise,
                                               self.task.socket_min_visible_fraction, self.task.socket_basin)
+        self.planner = HandoverPlanner(self.workcell, self.data, self.ik, self.flange_ik, self.manip_ik, self.socket,
+                                       self.peg_tracker.visibility, self.socket_tracker.visibility, self.task)
         self.dt = 1.0 / self.task.control_hz
         self.n_substeps = int(round(self.dt / self.model.opt.timestep))
-        self._hand_body = int(self.model.site_bodyid[ids.tcp_site])
-        self._finger_geoms = np.array([g for g in ids.hand_geoms.tolist()
-                                       if self.model.geom_contype[g] or self.model.geom_conaffinity[g]])
-        self.insert_observation_space = spaces.Dict({
+        #: the estimate phase's observation space (``Estimation-v0``'s) and action keys
+        self.estimate_observation_space = self.observation_space
+        est_action = self.action_space
+        self.observation_space = spaces.Dict({
+            **self.estimate_observation_space.spaces,
             "agent_pos": spaces.Box(-np.inf, np.inf, (9,), np.float64),
             "environment_state": spaces.Box(-np.inf, np.inf, (10,), np.float64),
             "socket_state": spaces.Box(-np.inf, np.inf, (10,), np.float64),
             "tcp_pose": spaces.Box(-np.inf, np.inf, (9,), np.float64),
             "force": spaces.Box(0.0, np.inf, (1,), np.float64),
+            "phase": spaces.Discrete(len(PHASES)),
         })
-        self.insert_action_space = spaces.Dict({"camera": PoseVectorSpace(position_bound=1.5),
-                                                "tcp": PoseVectorSpace(position_bound=1.5)})
+        self.action_space = spaces.Dict({**est_action.spaces,
+                                         "camera": PoseVectorSpace(position_bound=1.5),
+                                         "tcp": PoseVectorSpace(position_bound=1.5)})
         self._phase = "estimate"
+        self._episode_started = False
 
     def _compile_workcell(self, cfg: WorkcellConfig) -> Workcell:
         return compile_workcell(self.part.mesh, self.part.collision, cfg,
@@ -238,64 +284,43 @@ class PegInHoleEnv(EstimationEnv):
         return self._phase
 
     def T_world_obj(self) -> NDArray:
-        b = self.ids.object_body
-        return make_pose(self.data.xmat[b].reshape(3, 3), self.data.xpos[b])
+        """Privileged: the true peg pose (world frame)."""
+        return self.planner.T_world_obj()
 
     def T_world_tcp(self) -> NDArray:
-        s = self.ids.tcp_site
-        return make_pose(self.data.site_xmat[s].reshape(3, 3), self.data.site_xpos[s])
+        return self.planner.T_world_tcp()
 
     def T_world_hand(self) -> NDArray:
-        b = self._hand_body
-        return make_pose(self.data.xmat[b].reshape(3, 3), self.data.xpos[b])
+        return self.planner.T_world_hand()
 
     def T_base_e(self) -> NDArray:
+        """The sensing flange in the sensing base frame."""
         s = self.ids.sensing_flange_site
         return self.T_base_world @ make_pose(self.data.site_xmat[s].reshape(3, 3), self.data.site_xpos[s])
 
     def T_world_tracker_cam(self) -> NDArray:
+        """The tracking camera (wrist or world, OpenCV axes) in the world frame."""
         if self.tracker_camera == "wrist":
             s = self.ids.wrist_site
             return make_pose(self.data.site_xmat[s].reshape(3, 3), self.data.site_xpos[s])
         c = self.ids.world_cam
         return mujoco_cam_to_opencv(make_pose(self.data.cam_xmat[c].reshape(3, 3), self.data.cam_xpos[c]))
 
-    def seat(self):
+    def seat(self) -> SeatState:
         """Privileged: the true peg pose relative to the socket (:class:`SeatState`)."""
         return seat_state(invert(self.socket.pose(self.data)) @ self.T_world_obj())
 
-    # ------------------------------------------------------------------ reset
-    def _sample_socket(self, rng: np.random.Generator) -> bool:
-        """A socket pose where the correct insertion is kinematically feasible."""
-        cfg = self.task
-        T_true = self.T_world_obj()
-        T_tcp = table_grasp(T_true, self.T_world_mbase[:2, 3])
-        T_obj_tcp = invert(T_true) @ T_tcp
-        x0, x1, y0, y1 = cfg.socket_region
-        for _ in range(20):
-            yaw = np.radians(rng.uniform(*cfg.socket_yaw_deg))
-            T_ws = make_pose(axis_angle_to_matrix([0, 0, 1], yaw),
-                             [rng.uniform(x0, x1), rng.uniform(y0, y1), SOCKET_CENTRE_HEIGHT])
-            self.socket.set_pose(self.data, T_ws)
-            mujoco.mj_forward(self.model, self.data)
-            ok = True
-            q = self.data.qpos.copy()
-            for ins in (-cfg.carry_hover, 0.03):
-                T_w_tcp = T_ws @ peg_pose_in_socket(ins) @ T_obj_tcp
-                res = self.manip_ik.solve(invert(self.T_world_mbase) @ T_w_tcp, q)
-                if not res.feasible:
-                    ok = False
-                    break
-                q[self.ids.manip_qpos[:7]] = res.q
-            if ok:
-                self._T_world_socket = T_ws
-                return True
-        return False
+    @property
+    def world_K(self):
+        return self.workcell.world_intrinsics()
 
+    # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         for attempt in range(20):
             obs, info = super().reset(seed=seed if attempt == 0 else None, options=options)
-            if self._sample_socket(self.np_random):
+            T_ws = self.planner.sample_socket(self.np_random)
+            if T_ws is not None:
+                self._T_world_socket = T_ws
                 break
         else:
             raise RuntimeError("PegInHole-v0: no socket pose with a feasible insertion in 20 placements")
@@ -307,16 +332,19 @@ class PegInHoleEnv(EstimationEnv):
         self._phase = "estimate"
         self._record: dict[str, Any] = {}
         self._peak_force = 0.0
+        self._last_force = 0.0
         self._t = 0
         self._invalid_run = 0
         self._seated_run = 0
         self._depth_history: list[tuple[float, float]] = []
+        self._final: tuple[dict, dict] | None = None
+        self._episode_started = True
         mujoco.mj_forward(self.model, self.data)
-        obs = self._observe()  # the socket now in its place
+        wrist = self._observe()  # the socket now in its place
         info = self._info()
         info["phase"] = "estimate"
         info["socket_in_world_view"] = self._socket_in_world_view()
-        return obs, info
+        return self._observation(wrist, self._estimate_state()), info
 
     def _socket_in_world_view(self) -> bool:
         c = self.ids.world_cam
@@ -324,304 +352,28 @@ class PegInHoleEnv(EstimationEnv):
         vis = self.socket_tracker.visibility.compute(self.data, T, self.world_K)
         return bool(vis.in_fov and vis.visible_fraction >= self.task.socket_min_visible_fraction)
 
-    @property
-    def world_K(self):
-        return self.workcell.world_intrinsics()
+    # ------------------------------------------------------------------ observations
+    def _observation(self, wrist: dict[str, NDArray], state: dict[str, NDArray]) -> dict[str, Any]:
+        """The full observation: the wrist part (``Estimation-v0``'s keys), the insertion
+        state and the phase (a fresh copy of every array)."""
+        obs = {k: np.array(v, copy=True) for k, v in wrist.items()}
+        obs.update({k: np.array(v, copy=True) for k, v in state.items()})
+        obs["phase"] = np.int64(PHASES[self._phase])
+        return obs
 
-    # ------------------------------------------------------------------ grasp
-    def _follow_manip(self, q_goal: NDArray, speed: float = 0.5) -> None:
-        ids = self.ids
-        traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.manip_qpos[:7]], q_goal]),
-                                    max_velocity=speed * np.array([2.175] * 4 + [2.61] * 3))
-        follow(self.model, self.data, traj, ids.manip_qpos[:7], ids.manip_act[:7], None, settle_time=0.2)
+    def _estimate_state(self) -> dict[str, NDArray]:
+        """The insertion keys in the estimate phase: live flange and TCP poses, no peg pose yet
+        (the identity, validity 0), the socket's nominal pose (validity 0), no force."""
+        Tb = self.T_base_world
+        return {
+            "agent_pos": pose_to_vec9(self.T_base_e()),
+            "environment_state": np.concatenate([pose_to_vec9(np.eye(4)), [0.0]]),
+            "socket_state": np.concatenate([pose_to_vec9(Tb @ self._socket_prior), [0.0]]),
+            "tcp_pose": pose_to_vec9(Tb @ self.T_world_tcp()),
+            "force": np.zeros(1),
+        }
 
-    def _set_gripper(self, opening: float, seconds: float) -> None:
-        a = self.ids.manip_act[7]
-        self.data.ctrl[a] = 255.0 * np.clip(opening / 2.0, 0.0, 0.04) / 0.04
-        for _ in range(int(seconds / self.model.opt.timestep)):
-            mujoco.mj_step(self.model, self.data)
-
-    def _survey_view(self, T_world_est: NDArray) -> str:
-        """Move the wrist camera out of the manipulation arm's way, to a view of the
-        estimated peg and the socket's nominal pose. The view looks from the side the
-        fingers will face at the insertion (the hand is horizontal there: seen from behind
-        it, it would hide the peg), 45 deg up, or the nearest reachable azimuth."""
-        from ..geometry import look_at
-
-        ids = self.ids
-        T_tcp = table_grasp(T_world_est, self.T_world_mbase[:2, 3])
-        T_ins = self._socket_prior @ peg_pose_in_socket(0.0) @ invert(T_world_est) @ T_tcp
-        h = T_ins[:2, 2]
-        az0 = float(np.arctan2(h[1], h[0])) if np.linalg.norm(h) > 1e-3 else np.pi / 2
-        mid = 0.5 * (T_world_est[:3, 3] + self._socket_prior[:3, 3])
-        mid[2] = 0.06
-        # Azimuths from the far side of the table (x > 0) round to the sensing arm's side
-        # (+y): the manipulation arm comes from the near, -y corner and would hide the peg.
-        azs = np.radians(np.arange(0.0, 141.0, 20.0))
-        azs = azs[np.argsort(np.abs(np.angle(np.exp(1j * (azs - az0)))))]
-        for el, a in [(el, a) for a in azs[:4] for el in (45, 60)] + [(55, a) for a in azs[4:]]:
-            e = np.radians(el)
-            d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-            res = self.ik.solve(self.T_base_world @ look_at(mid + self.task.survey_standoff * d, mid), self.data.qpos)
-            if res.feasible:
-                traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.sensing_qpos], res.q]))
-                follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
-                return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg)"
-        return "no feasible survey view (the camera stays)"
-
-    def _transfer_configs(self, T_world_est: NDArray) -> list[NDArray]:
-        """Manipulation-arm joint configurations the insertion will pass through, as the
-        robot expects them from its estimate: now (lifted), peg turned upright above the
-        lift point, and hovering over the socket's nominal pose."""
-        T_obj_tcp = invert(T_world_est) @ table_grasp(T_world_est, self.T_world_mbase[:2, 3])
-        T_hover = self._socket_prior @ peg_pose_in_socket(-self.task.carry_hover) @ T_obj_tcp
-        T_up = make_pose(T_hover[:3, :3], 0.5 * (self.T_world_tcp()[:3, 3] + T_hover[:3, 3]))
-        T_up[2, 3] = max(self.T_world_tcp()[2, 3], T_hover[2, 3]) + 0.05
-        T_mb_w = invert(self.T_world_mbase)
-        q = self.data.qpos.copy()
-        out = [q[self.ids.manip_qpos[:7]].copy()]
-        res = self.manip_ik.solve(T_mb_w @ T_up, q)
-        if res.feasible:  # the via point is optional
-            q[self.ids.manip_qpos[:7]] = res.q
-            out.append(res.q)
-        res = self.manip_ik.solve(T_mb_w @ T_hover, q)
-        if not res.feasible:  # once more from the home posture (another IK branch)
-            q_home = q.copy()
-            q_home[self.ids.manip_qpos[:7]] = self.workcell.config.manip_home
-            res = self.manip_ik.solve(T_mb_w @ T_hover, q_home)
-            out = out[:1]
-        if not res.feasible:
-            return out[:1]
-        out.append(res.q)
-        return out
-
-    def _carry(self, T_world_est: NDArray) -> str:
-        """Carry the peg, upright, to the hover pose over the socket's nominal pose (joint-space
-        minimum-jerk moves through a via point above the lift point). Open loop on the
-        estimate: the insertion controller closes the loop on the perceived poses from there."""
-        configs = self._transfer_configs(T_world_est)
-        if len(configs) < 2:
-            return "carry unreachable: the insertion starts from the lift pose"
-        for q in configs[1:]:
-            self._follow_manip(q, speed=0.4)
-        return "ok"
-
-    def _pose_arm_with_peg(self, q_manip: NDArray, T_hand_obj: NDArray) -> None:
-        """Kinematics only: the manipulation arm at ``q_manip`` with the peg in its hand."""
-        ids = self.ids
-        self.data.qpos[ids.manip_qpos[:7]] = q_manip
-        mujoco.mj_kinematics(self.model, self.data)
-        T = self.T_world_hand() @ T_hand_obj
-        a = ids.object_qpos
-        self.data.qpos[a: a + 3] = T[:3, 3]
-        wxyz = np.zeros(4)
-        mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(T[:3, :3]).ravel())
-        self.data.qpos[a + 3: a + 7] = wxyz
-        mujoco.mj_kinematics(self.model, self.data)
-
-    def _tracking_view(self, T_world_est: NDArray, standoffs: tuple[float, ...] | None = None) -> dict[str, Any]:
-        """After the lift: the first tracking view of the insertion. Of an azimuth x
-        elevation grid (aimed between the peg's hover pose and the socket's nominal pose), the
-        reachable view, with a collision-free joint path, that sees the most of the peg past
-        the hand in the hover configuration (:meth:`_transfer_configs`) and of the socket.
-        The grid is searched at the camera distances ``standoffs`` (default
-        ``tracking_standoffs``) in turn: the next distance only when no view found so far sees
-        ``min_socket_visibility`` of the socket and ``min_visible_fraction`` of the peg (a socket
-        far out on the table can be reachable only from nearer, or visible past the hand only
-        from farther). Visibility is ray-cast on the simulated scene; the robot can compute the
-        same from its own arm model and its estimate of the peg."""
-        task = self.task
-        standoffs = tuple(task.tracking_standoffs if standoffs is None else standoffs)
-        scored: list[tuple[float, Any, str, float, float]] = []
-        for standoff in standoffs:
-            scored += self._score_tracking_views(T_world_est, standoff)
-            scored.sort(key=lambda c: -c[0])
-            found = self._first_free_view(scored)
-            if found is None:
-                continue
-            path, (_, _, text, sock, peg) = found
-            if (sock >= task.min_socket_visibility and peg >= task.min_visible_fraction) \
-                    or standoff == standoffs[-1]:
-                self._move_sensing(path)
-                return {"view": text + (" (via home)" if len(path) == 3 else ""), "socket_visibility": sock}
-        return {"view": "no collision-free tracking view (the camera stays)", "socket_visibility": 0.0}
-
-    def _score_tracking_views(self, T_world_est: NDArray, standoff: float) -> list[tuple[float, Any, str, float, float]]:
-        """``(score, q_view, text, socket visibility, worst peg visibility)`` of every reachable
-        view of the azimuth x elevation grid at camera distance ``standoff`` (two IK branches)."""
-        from ..geometry import look_at
-
-        ids = self.ids
-        q_now, qvel = self.data.qpos.copy(), self.data.qvel.copy()
-        T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
-        configs = self._transfer_configs(T_world_est)[-1:]  # where the tracked insertion starts
-        peg = (self._socket_prior @ peg_pose_in_socket(-self.task.carry_hover))[:3, 3]
-        aim = 0.6 * peg + 0.4 * self._socket_prior[:3, 3]
-        K = self.workcell.wrist_intrinsics()
-        scored: list[tuple[float, Any, str, float, float]] = []
-        q_start_home = q_now.copy()
-        q_start_home[ids.sensing_qpos] = self.workcell.config.sensing_home
-        for el in (30.0, 45.0, 60.0):
-            for az in np.arange(-20.0, 340.0, 30.0):
-                e, a = np.radians(el), np.radians(az)
-                d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-                T_view = self.T_base_world @ look_at(aim + standoff * d, aim)
-                # Two IK branches: from the current posture and from home (a different elbow
-                # may reach the view without crossing the other arm).
-                sols = [r.q for r in (self.ik.solve(T_view, q_now), self.ik.solve(T_view, q_start_home)) if r.feasible]
-                if len(sols) == 2 and np.abs(sols[0] - sols[1]).max() < 0.05:
-                    sols = sols[:1]
-                for q_view in sols:
-                    self.data.qpos[:] = q_now
-                    self.data.qpos[ids.sensing_qpos] = q_view
-                    worst = 1.0
-                    for q_m in configs:
-                        self._pose_arm_with_peg(q_m, T_hand_obj)
-                        T_wc = make_pose(self.data.site_xmat[ids.wrist_site].reshape(3, 3),
-                                         self.data.site_xpos[ids.wrist_site])
-                        vis = self.peg_tracker.visibility.compute(self.data, T_wc, K)
-                        worst = min(worst, vis.visible_fraction if vis.in_fov else 0.0)
-                    # The socket at its nominal pose, seen past the arm in its last configuration.
-                    T_true = self.socket.pose(self.data)
-                    self.socket.set_pose(self.data, self._socket_prior)
-                    mujoco.mj_kinematics(self.model, self.data)
-                    sv = self.socket_tracker.visibility.compute(self.data, T_wc, K)
-                    self.socket.set_pose(self.data, T_true)
-                    sock = sv.visible_fraction if sv.in_fov else 0.0
-                    score = min(worst, sock, 0.6) + 0.05 * (worst + sock)  # both well enough in view
-                    scored.append((score, q_view, f"azimuth {az:.0f} deg, elevation {el:.0f} deg, "
-                                                  f"{standoff * 100:.0f} cm away, worst peg visibility {worst:.2f}, "
-                                                  f"socket visibility {sock:.2f}", sock, worst))
-        self.data.qpos[:] = q_now
-        self.data.qvel[:] = qvel
-        mujoco.mj_forward(self.model, self.data)
-        return scored
-
-    def _first_free_view(self, scored: list) -> tuple[list[NDArray], tuple] | None:
-        """The first of the (sorted) ``scored`` views the camera can reach without sweeping
-        through the other arm, straight in joint space or through its home posture: its joint
-        path and entry, or None."""
-        q0 = self.data.qpos[self.ids.sensing_qpos].copy()
-        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-        for entry in scored:
-            for path in ([q0, entry[1]], [q0, q_home, entry[1]]):
-                if all(self._sensing_path_free(a, b) for a, b in zip(path[:-1], path[1:])):
-                    return path, entry
-        return None
-
-    def _move_sensing(self, path: list[NDArray]) -> None:
-        """Move the sensing arm along joint-space waypoints (minimum-jerk, then settle)."""
-        traj = JointTrajectory.plan(np.vstack(path))
-        follow(self.model, self.data, traj, self.ids.sensing_qpos, self.ids.sensing_act, None, settle_time=0.2)
-
-    def _sensing_path_free(self, q0: NDArray, q1: NDArray, n: int = 12) -> bool:
-        return self._arm_path_free("sensing", q0, q1, n)
-
-    def _arm_path_free(self, arm_name: str, q0: NDArray, q1: NDArray, n: int = 12) -> bool:
-        """Whether an arm's straight joint path ``q0 -> q1`` stays clear of the rest of the
-        cell (checked on a scratch copy of the state; the held peg moves with the hand)."""
-        if not hasattr(self, "_scratch"):
-            self._scratch = mujoco.MjData(self.model)
-        d = self._scratch
-        arm = self.ik.arm_geoms if arm_name == "sensing" else self.manip_ik.arm_geoms
-        adr = self.ids.sensing_qpos if arm_name == "sensing" else self.ids.manip_qpos[:7]
-        ignore = set(self.ids.object_geoms.tolist()) if arm_name == "manip" else set()
-        T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
-        q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
-        for s in np.linspace(0.0, 1.0, n)[1:]:
-            d.qpos[:] = self.data.qpos
-            d.qpos[adr] = q0 + s * (q1 - q0)
-            if arm_name == "manip":
-                mujoco.mj_kinematics(self.model, d)
-                b = self._hand_body
-                T = make_pose(d.xmat[b].reshape(3, 3), d.xpos[b]) @ T_hand_obj
-                a = self.ids.object_qpos
-                d.qpos[a: a + 3] = T[:3, 3]
-                wxyz = np.zeros(4)
-                mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(T[:3, :3]).ravel())
-                d.qpos[a + 3: a + 7] = wxyz
-            d.mocap_pos[:], d.mocap_quat[:] = self.data.mocap_pos, self.data.mocap_quat
-            d.eq_active[:] = self.data.eq_active
-            mujoco.mj_forward(self.model, d)
-            for i in range(d.ncon):
-                c = d.contact[i]
-                g1, g2 = int(c.geom1), int(c.geom2)
-                if g1 in ignore or g2 in ignore:
-                    continue
-                if ((g1 in arm) != (g2 in arm)) and c.dist < 0.0:
-                    return False
-        return True
-
-    def _grasp(self, T_base_obj_est: NDArray) -> dict[str, Any]:
-        """Pick the peg from its estimated pose (see the module docstring)."""
-        cfg, ids = self.task, self.ids
-        T_world_est = self.T_world_base @ T_base_obj_est
-        rec: dict[str, Any] = {"ok": False}
-        try:
-            T_tcp = table_grasp(T_world_est, self.T_world_mbase[:2, 3])
-        except ValueError as e:
-            rec["reason"] = f"no grasp: {e}"
-            return rec
-        T_mb_w = invert(self.T_world_mbase)
-        q = self.data.qpos.copy()
-        path = []
-        for dz in (cfg.pregrasp_height, 0.0):
-            T = T_tcp.copy()
-            T[2, 3] += dz
-            res = self.manip_ik.solve(T_mb_w @ T, q)
-            if not res.feasible:
-                rec["reason"] = f"grasp unreachable ({res.reason})"
-                return rec
-            q[ids.manip_qpos[:7]] = res.q
-            path.append(res.q)
-        self._set_gripper(0.08, 0.2)
-        self._follow_manip(path[0])
-        self._follow_manip(path[1], speed=0.15)
-        self._set_gripper(0.0, 0.8)
-        width = float(self.data.qpos[ids.manip_qpos[7]] + self.data.qpos[ids.manip_qpos[8]])
-        rec["finger_width_mm"] = width * 1e3
-        T_w_obj = self.T_world_obj()
-        # The grasp as planned (TCP in the estimated peg frame) vs as it physically is.
-        T_obj_tcp_plan = invert(T_world_est) @ T_tcp
-        T_obj_tcp_real = invert(T_w_obj) @ self.T_world_tcp()
-        dt, dr = relative_error(T_obj_tcp_plan, T_obj_tcp_real)
-        rec.update(grasp_error_mm=dt * 1e3, grasp_error_deg=dr)
-        if width < 0.01:  # closed on nothing: the peg is not between the fingers
-            rec["reason"] = "grasp missed the peg"
-            return rec
-        # Hold: the weld at the relative pose the fingers produced.
-        T_hand_obj = invert(self.T_world_hand()) @ T_w_obj
-        e = ids.grasp_weld
-        m = self.model
-        m.eq_data[e, 0:3] = 0.0
-        m.eq_data[e, 3:6] = T_hand_obj[:3, 3]
-        mq = np.zeros(4)
-        mujoco.mju_mat2Quat(mq, np.ascontiguousarray(T_hand_obj[:3, :3]).ravel())
-        m.eq_data[e, 6:10] = mq
-        m.eq_data[e, 10] = 1.0
-        self.data.eq_active[e] = 1
-        T = T_tcp.copy()
-        T[2, 3] += cfg.lift_height
-        res = self.manip_ik.solve(T_mb_w @ T, self.data.qpos)
-        if res.feasible:
-            self._follow_manip(res.q, speed=0.3)
-        else:
-            rec["lift_ik"] = f"{res.reason} {res.contacts}"
-        rec["lifted_mm"] = float((self.T_world_obj()[2, 3] - T_w_obj[2, 3]) * 1e3)
-        rec["ok"] = rec["lifted_mm"] > 0.5 * cfg.lift_height * 1e3
-        if not rec["ok"]:
-            rec["reason"] = "the peg did not come up with the hand"
-        rec["wrong_pose"] = bool(dt > cfg.grasp_tol[0] or dr > cfg.grasp_tol[1])
-        return rec
-
-    # ------------------------------------------------------------------ phase 2
-    def _track_both(self) -> tuple[Any, Any]:
-        T_wc = self.T_world_tracker_cam()
-        K = self.workcell.wrist_intrinsics() if self.tracker_camera == "wrist" else self.world_K
-        return (self.peg_tracker.track(self.data, T_wc, K, self._track_rng),
-                self.socket_tracker.track(self.data, T_wc, K, self._track_rng))
-
-    def _insert_obs(self, peg, sock) -> dict[str, NDArray]:
+    def _insert_state(self, peg: TrackResult, sock: TrackResult) -> dict[str, NDArray]:
         Tb = self.T_base_world
         return {
             "agent_pos": pose_to_vec9(self.T_base_e()),
@@ -631,64 +383,35 @@ class PegInHoleEnv(EstimationEnv):
             "force": np.array([self._last_force]),
         }
 
-    def _start_insertion(self, T_base_est: NDArray) -> tuple[dict, dict]:
+    def _insert_wrist(self) -> dict[str, NDArray]:
+        """The wrist keys in the insert phase (live render, or zero images; see the module docstring)."""
+        if self.insert_wrist_images:
+            return self._observe()
+        H, W = self.height, self.width
+        return {"rgb": np.zeros((H, W, 3), np.uint8), "depth": np.zeros((H, W), np.float32),
+                "mask": np.zeros((H, W), np.uint8), "intrinsics": self.intrinsics.K, "camera_pose": self.T_base_cam(),
+                "joint_pos": self.data.qpos[self.ids.sensing_qpos].copy(),
+                "nbv_remaining": np.array(self.nbv_budget - self._nbv_count, dtype=np.int64)}
+
+    def _track_both(self) -> tuple[TrackResult, TrackResult]:
+        T_wc = self.T_world_tracker_cam()
+        K = self.workcell.wrist_intrinsics() if self.tracker_camera == "wrist" else self.world_K
+        return (self.peg_tracker.track(self.data, T_wc, K, self._track_rng),
+                self.socket_tracker.track(self.data, T_wc, K, self._track_rng))
+
+    # ------------------------------------------------------------------ the hand-over
+    def _start_insertion(self, T_base_est: NDArray) -> tuple[TrackResult, TrackResult]:
+        T_world_est = self.T_world_base @ T_base_est
         # The trackers start from the estimate as it was handed over (before the pick moves the peg).
-        self._record["tracker"] = self.peg_tracker.handover(self.T_world_base @ T_base_est, self.T_world_obj())
-        self._record["survey_view"] = self._survey_view(self.T_world_base @ T_base_est)
-        grasp = self._grasp(T_base_est)
-        self._record["grasp"] = grasp
-        if grasp["ok"]:
-            T_world_est = self.T_world_base @ T_base_est
-            if self.tracker_camera == "wrist":
-                # Camera first (the manipulation arm is still over the pick area), carry second.
-                # Carry first and choose the view after it if the carry would sweep through the
-                # sensing arm, or if the camera-first view sees too little of the socket (the
-                # views that would see it can be blocked by the arm still over the pick area);
-                # the camera waits where it was, or at home if the carry would hit it there.
-                q_keep = self.data.qpos[self.ids.sensing_qpos].copy()
-                # before the carry: the nominal distance only (the hover configuration it predicts
-                # visibility for is not reached yet; a poor view sends the carry first instead)
-                view = self._tracking_view(T_world_est, self.task.tracking_standoffs[:1])
-                q_first = self.data.qpos[self.ids.sensing_qpos].copy()
-                configs = self._transfer_configs(T_world_est)
-
-                def carry_free() -> bool:
-                    return len(configs) >= 2 and all(self._arm_path_free("manip", a, b)
-                                                     for a, b in zip(configs[:-1], configs[1:]))
-
-                socket_poor = view["socket_visibility"] < self.task.min_socket_visibility
-                was_free = carry_free()
-                if was_free and not socket_poor:
-                    self._record["carry"] = self._carry(T_world_est)
-                else:
-                    self._move_sensing([q_first, q_keep])
-                    blocked = was_free and not carry_free()  # the camera's start posture is in the carry's way
-                    if blocked:
-                        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-                        if self._sensing_path_free(q_keep, q_home):
-                            self._move_sensing([q_keep, q_home])  # park the camera at home for the carry
-                            blocked = not carry_free()
-                            if blocked:
-                                self._move_sensing([q_home, q_keep])
-                    if blocked:  # nowhere for the camera to wait: camera first, as before
-                        self._move_sensing([q_keep, q_first])
-                        self._record["carry"] = self._carry(T_world_est)
-                    else:
-                        self._record["carry"] = self._carry(T_world_est)
-                        first = view
-                        view = self._tracking_view(T_world_est)
-                        view["order"] = ("carry first" if not was_free else
-                                         f"carry first (the camera-first view saw {first['socket_visibility']:.2f} "
-                                         "of the socket)")
-                self._record["tracking_view"] = view
-            else:
-                self._record["carry"] = self._carry(T_world_est)
+        self._record["tracker"] = self.peg_tracker.handover(T_world_est, self.T_world_obj())
+        self._record.update(self.planner.hand_over(T_world_est, self._socket_prior,
+                                                   wrist_camera=self.tracker_camera == "wrist"))
         self.socket_tracker.handover(self._socket_prior, self._T_world_socket)
         self.socket_tracker.last = self._socket_prior.copy()
         self._last_force = 0.0
         peg, sock = self._track_both()
         self._phase = "insert"
-        return self._insert_obs(peg, sock), {"peg": peg, "socket": sock}
+        return peg, sock
 
     def _finish(self, info: dict, cause: str | None) -> None:
         grasp = self._record.get("grasp", {})
@@ -698,49 +421,62 @@ class PegInHoleEnv(EstimationEnv):
         info["failure_cause"] = cause
         info["is_success"] = cause is None
         self._phase = "done"
+        info["phase"] = "done"
 
     def _episode_info(self) -> dict[str, Any]:
         s = self.seat()
+        rec = copy.deepcopy(self._record)
         return {"phase": self._phase, "t": self._t, "peak_force": self._peak_force,
                 "seat": {"insertion_mm": s.insertion * 1e3, "lateral_mm": s.lateral * 1e3,
                          "tilt_deg": s.tilt_deg, "yaw_deg": s.yaw_deg},
-                "estimation": self._record.get("estimation"), "grasp": self._record.get("grasp"),
-                "tracker": self._record.get("tracker"), "tracking_view": self._record.get("tracking_view"),
+                "estimation": rec.get("estimation"), "grasp": rec.get("grasp"),
+                "tracker": rec.get("tracker"), "tracking_view": rec.get("tracking_view"),
                 "socket_ever_tracked": bool(self.socket_tracker.ever_valid),
                 "privileged": {"T_base_obj": self.T_base_obj_true(),
                                "T_base_socket": self.T_base_world @ self.socket.pose(self.data)}}
 
+    # ------------------------------------------------------------------ step
     def step(self, action):
+        if not self._episode_started:
+            raise RuntimeError("call reset() before step()")
         if self._phase == "estimate":
             return self._step_estimate(action)
         if self._phase == "insert":
             return self._step_insert(action)
-        raise RuntimeError("the episode is over; call reset()")
+        obs, info = copy.deepcopy(self._final)  # the episode is over: its last step again
+        return obs, 0.0, True, False, info
+
+    def _done(self, obs: dict, reward: float, terminated: bool, info: dict):
+        obs["phase"] = np.int64(PHASES[self._phase])
+        if terminated:
+            self._final = copy.deepcopy((obs, info))
+        return obs, reward, terminated, False, info
 
     def _step_estimate(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
+        wrist, reward, terminated, truncated, info = super().step(action)
         if not (terminated or truncated):
             info["phase"] = "estimate"
-            return obs, reward, False, False, info
+            return self._observation(wrist, self._estimate_state()), reward, False, False, info
         T_est = vec9_to_pose(np.asarray(action["object_pose"], dtype=float).reshape(-1), strict=True)
         self._record["estimation"] = {"is_success": bool(info["is_success"]), **info["pose_error"],
                                       "nbv_count": int(info["nbv_count"])}
-        obs2, _ = self._start_insertion(T_est)
+        peg, sock = self._start_insertion(T_est)
+        obs = self._observation(self._insert_wrist(), self._insert_state(peg, sock))
         info2 = self._episode_info()
         info2["ik"], info2["moved"] = info["ik"], info["moved"]
-        grasp = self._record["grasp"]
-        if not grasp["ok"]:
+        if not self._record["grasp"]["ok"]:
             self._finish(info2, "wrong grasp pose")
-            return obs2, 0.0, True, False, info2
+            return self._done(obs, 0.0, True, info2)
         info2["is_success"] = False
-        return obs2, 0.0, False, False, info2
+        return self._done(obs, 0.0, False, info2)
 
     def _validate_insert_action(self, action) -> tuple[NDArray, NDArray]:
-        if not isinstance(action, dict) or not {"camera", "tcp"} <= set(action):
+        if not isinstance(action, dict) or not set(INSERT_ACTION_KEYS) <= set(action):
             raise ValueError("in the insert phase the action is a dict {'camera': (9,) sensing flange target, "
-                             "'tcp': (9,) manipulation TCP target}, both [x, y, z, r6d] in the sensing base frame")
+                             "'tcp': (9,) manipulation TCP target}, both [x, y, z, r6d] in the sensing base frame "
+                             "(other keys are ignored)")
         out = []
-        for k in ("camera", "tcp"):
+        for k in INSERT_ACTION_KEYS:
             try:
                 out.append(vec9_to_pose(np.asarray(action[k], dtype=float).reshape(-1), strict=True))
             except ValueError as e:
@@ -749,35 +485,14 @@ class PegInHoleEnv(EstimationEnv):
 
     def _step_insert(self, action):
         T_be_target, T_bt_target = self._validate_insert_action(action)
-        cfg, ids = self.task, self.ids
-        rs = self.flange_ik.step_towards(T_be_target, self.data.qpos, self.dt, cfg.sensing_max_velocity,
-                                         cfg.ik_iterations)
-        if rs.contacts:  # safety: the sensing arm does not drive into the other arm, the peg or the cell
-            rs.q = self.data.qpos[ids.sensing_qpos].copy()
-            rs.reason = "held (the motion would collide)"
-        T_mb_b = invert(self.T_world_mbase) @ self.T_world_base
-        # the manipulation arm keeps its links off the table and the cell (a low socket otherwise
-        # has link 5 pressed on the table and the peg dragged sideways into a jam), but not off the
-        # socket: the hand must come within the clearance of its top to seat the peg (the force
-        # guard below watches that contact)
-        rm = self.manip_ik.step_towards(T_mb_b @ T_bt_target, self.data.qpos, self.dt, cfg.manip_max_velocity,
-                                        cfg.ik_iterations, avoid_collisions=True, may_touch=self.socket.geoms)
-        q0s, q0m = self.data.qpos[ids.sensing_qpos].copy(), self.data.qpos[ids.manip_qpos[:7]].copy()
-        force = 0.0
-        for i in range(1, self.n_substeps + 1):
-            s = i / self.n_substeps
-            self.data.ctrl[ids.sensing_act] = q0s + s * (rs.q - q0s)
-            self.data.ctrl[ids.manip_act[:7]] = q0m + s * (rm.q - q0m)
-            mujoco.mj_step(self.model, self.data)
-            f = contact_force(self.model, self.data, ids.object_geoms, self.socket.geoms)
-            force = max(force, f)
-        self._last_force = float(contact_force(self.model, self.data, ids.object_geoms, self.socket.geoms))
-        self._peak_force = max(self._peak_force, force)
+        cfg = self.task
+        arms = self.planner.drive_arms(T_be_target, T_bt_target, self.dt, self.n_substeps)
+        self._last_force = arms.force
+        self._peak_force = max(self._peak_force, arms.peak_force)
         self._t += 1
-        mujoco.mj_forward(self.model, self.data)
         peg, sock = self._track_both()
         self._invalid_run = 0 if peg.valid else self._invalid_run + 1
-        obs = self._insert_obs(peg, sock)
+        state = self._insert_state(peg, sock)
         seat = self.seat()
         self._seated_run = self._seated_run + 1 if seat.seated(cfg.seat) else 0
         cause: str | None = "running"
@@ -789,39 +504,21 @@ class PegInHoleEnv(EstimationEnv):
             cause = "pose-loss"
         elif not self.socket_tracker.ever_valid and self._t >= cfg.socket_wait_steps:
             cause = "socket out of view"
-        elif self._stalled_in_contact(seat):
+        elif stalled_in_contact(self._depth_history, seat.insertion, self._last_force, cfg):
             cause = "insertion jam"
         elif self._t >= cfg.max_insert_steps:
-            cause = self._timeout_cause(seat)
+            cause = timeout_cause(seat, bool(self.socket_tracker.ever_valid), self._last_force)
         info = self._episode_info()
         info.update(pose_valid=peg.valid, socket_valid=sock.valid, force=self._last_force,
                     visible_fraction=peg.visible_fraction,
-                    ik={"camera": rs.reason, "tcp": rm.reason})
+                    ik={"camera": arms.camera.reason, "tcp": arms.tcp.reason})
         terminated = cause != "running"
         if terminated:
             self._finish(info, cause)
         else:
             info["is_success"] = False
-        return obs, (1.0 if info["is_success"] else 0.0), terminated, False, info
-
-    def _stalled_in_contact(self, seat) -> bool:
-        """Jammed: pressed against the socket (> ``jam_force``) without getting deeper by
-        ``jam_progress`` for ``jam_steps`` control steps."""
-        cfg = self.task
-        self._depth_history.append((seat.insertion, self._last_force))
-        h = self._depth_history[-cfg.jam_steps:]
-        if len(h) < cfg.jam_steps:
-            return False
-        return (all(f > cfg.jam_force for _, f in h)
-                and max(d for d, _ in h) - h[0][0] < cfg.jam_progress)
-
-    def _timeout_cause(self, seat) -> str:
-        if not self.socket_tracker.ever_valid:
-            return "socket out of view"
-        near = seat.lateral < 0.01 and -0.01 < seat.insertion < 0.03
-        if near and (self._last_force > 0.5 or seat.insertion > 0.0):
-            return "insertion jam"
-        return "timeout"
+        obs = self._observation(self._insert_wrist(), state)
+        return self._done(obs, (1.0 if info["is_success"] else 0.0), terminated, info)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -829,11 +526,35 @@ class PegInHoleEnv(EstimationEnv):
         c = self.workcell.config.world_intrinsics
         return self.renderer.render(self.data, self.ids.world_cam, c.width, c.height, rgb=True, depth=False).rgb
 
+    # ------------------------------------------------------------------ pickling
+    _EPISODE_FIELDS = ("_phase", "_record", "_peak_force", "_last_force", "_t", "_invalid_run", "_seated_run",
+                       "_depth_history", "_final", "_socket_prior", "_T_world_socket", "_track_rng", "_nbv_count",
+                       "_steps", "_noise_rng", "_np_random", "_np_random_seed", "_obs", "_placement_sample",
+                       "_resolvable", "_episode_started")
+
     def __getstate__(self):
-        return {"kwargs": self._init_kwargs}
+        """The construction kwargs and the whole episode: the simulation's integration state,
+        the grasp weld, the trackers, the counters and every random generator, so a copy
+        takes the same next step."""
+        spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        mj = np.zeros(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, mj, spec)
+        trackers = [{k: copy.deepcopy(getattr(t, k)) for k in ("offset", "locked", "last", "ever_valid")}
+                    for t in (self.peg_tracker, self.socket_tracker)]
+        return {"kwargs": self._init_kwargs, "mj_state": mj,
+                "weld": self.model.eq_data[self.ids.grasp_weld].copy(), "trackers": trackers,
+                "episode": {k: copy.deepcopy(getattr(self, k)) for k in self._EPISODE_FIELDS if hasattr(self, k)}}
 
     def __setstate__(self, state):
         self.__init__(**state["kwargs"])
+        self.model.eq_data[self.ids.grasp_weld] = state["weld"]
+        mujoco.mj_setState(self.model, self.data, state["mj_state"], int(mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_forward(self.model, self.data)
+        for t, s in zip((self.peg_tracker, self.socket_tracker), state["trackers"]):
+            for k, v in s.items():
+                setattr(t, k, v)
+        for k, v in state["episode"].items():
+            setattr(self, k, v)
 
 
 class EstimationPhase(gym.Wrapper):
@@ -858,4 +579,5 @@ class EstimationPhase(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-__all__ = ["PegInHoleEnv", "PegInHoleConfig", "PEG_IN_HOLE_WORKCELL", "LyingPlacement", "EstimationPhase", "FAILURE_CAUSES"]
+__all__ = ["PegInHoleEnv", "PegInHoleConfig", "PEG_IN_HOLE_WORKCELL", "LyingPlacement", "EstimationPhase",
+           "FAILURE_CAUSES", "PHASES", "ESTIMATE_ACTION_KEYS", "INSERT_ACTION_KEYS", "WRIST_IMAGE_KEYS"]
