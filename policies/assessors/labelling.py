@@ -39,7 +39,7 @@ import tempfile
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -154,9 +154,19 @@ def iter_labelled(part, estimator, indices, seed: int, settings: SamplerSettings
             yield int(i), object_crop(v.obs.rgb, v.obs.mask, CROP_SIZE), float(hyp.entropy), bool(wrong), v, hyp
 
 
-def label_in_process(part, estimator, indices, seed: int, settings: SamplerSettings) -> LabelledCrops:
-    """Label the training views ``indices`` here (no worker processes)."""
-    rows = [(i, c, h, w, state_row(v)) for i, c, h, w, v, _ in iter_labelled(part, estimator, indices, seed, settings)]
+def _ticking(indices, tick: Callable[[], None] | None) -> Iterator[int]:
+    """``indices``, calling ``tick()`` once each view is done (when the next one is asked for)."""
+    for i in indices:
+        yield i
+        if tick is not None:
+            tick()
+
+
+def label_in_process(part, estimator, indices, seed: int, settings: SamplerSettings,
+                     tick: Callable[[], None] | None = None) -> LabelledCrops:
+    """Label the training views ``indices`` here (no worker processes); ``tick()`` after each view."""
+    rows = [(i, c, h, w, state_row(v))
+            for i, c, h, w, v, _ in iter_labelled(part, estimator, _ticking(indices, tick), seed, settings)]
     if not rows:
         return LabelledCrops.empty()
     i, c, h, w, st = zip(*rows)
@@ -188,32 +198,58 @@ def label_training_views(part, estimator, n: int, seed: int, settings: SamplerSe
     if w < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     w = max(1, min(w, n // MIN_VIEWS_PER_WORKER))
-    if w == 1 or not rebuildable(estimator):
-        return label_in_process(part, estimator, range(n), seed, settings)
-    local = _single_thread(estimator)
-    try:  # the part renders the views, the estimator's own mesh + config label them
-        payload = pickle.dumps({"part": part, "mesh": local.mesh, "config": local.config, "n": n, "seed": seed,
-                                "settings": settings})
-    except (pickle.PicklingError, TypeError, AttributeError):
-        return label_in_process(part, estimator, range(n), seed, settings)  # not transferable: label here
+    from activepose_envs.progress import progress_bar
+
+    with progress_bar(n, f"labelling {getattr(part, 'name', 'part')} training views", unit="view") as bar:
+        if w == 1 or not rebuildable(estimator):
+            return label_in_process(part, estimator, range(n), seed, settings, tick=lambda: bar.update(1))
+        local = _single_thread(estimator)
+        try:  # the part renders the views, the estimator's own mesh + config label them
+            payload = pickle.dumps({"part": part, "mesh": local.mesh, "config": local.config, "n": n, "seed": seed,
+                                    "settings": settings})
+        except (pickle.PicklingError, TypeError, AttributeError):  # not transferable: label here
+            return label_in_process(part, estimator, range(n), seed, settings, tick=lambda: bar.update(1))
+        return _label_in_workers(part, local, n, seed, settings, w, payload, bar)
+
+
+def _label_in_workers(part, local, n: int, seed: int, settings: SamplerSettings, w: int, payload: bytes,
+                      bar) -> LabelledCrops:
+    """:func:`label_training_views` in this process and ``w - 1`` workers; ``bar`` counts every
+    process's finished views (each worker appends a byte to ``progress<k>`` per view)."""
     with tempfile.TemporaryDirectory(prefix="activepose-label-") as tmp:
         tmpd = pathlib.Path(tmp)
         (tmpd / "claims").mkdir()
         (tmpd / "job.pkl").write_bytes(payload)
         procs = []
+        own = [0]
+
+        def show() -> None:
+            done = own[0] + sum(f.stat().st_size for f in tmpd.glob("progress*"))
+            bar.update(min(n, done) - bar.n)
+
+        def tick() -> None:
+            own[0] += 1
+            show()
+
         try:
             for k in range(1, w):
                 procs.append(_start_worker(tmpd, k))
-            results = [label_in_process(part, local, claimed_views(tmpd / "claims", n), seed, settings)]
+            results = [label_in_process(part, local, claimed_views(tmpd / "claims", n), seed, settings, tick=tick)]
+            t_wait = time.monotonic()
+            while any(p[0].poll() is None for p in procs) and time.monotonic() - t_wait < WORKER_GRACE_S:
+                show()  # the workers' last views
+                time.sleep(0.5)
+            show()
+            grace = max(0.1, WORKER_GRACE_S - (time.monotonic() - t_wait))
             failed = []
             for p in procs:
-                res, problem = _collect(*p)
+                res, problem = _collect(*p, grace_s=grace)
                 if res is not None:
                     results.append(res)
                 else:
                     failed.append(str(p[1]))
                     warnings.warn(LabellingWarning(problem + "\nits views are labelled again in this process"),
-                                  stacklevel=2)
+                                  stacklevel=3)
             if failed:  # nothing is lost: the failed workers' blocks again, here (the same views, the same labels)
                 redo = [i for b in _blocks_of(tmpd / "claims", failed + [""]) for i in range(b * CLAIM_BLOCK,
                                                                                                 min(n, (b + 1) * CLAIM_BLOCK))]
@@ -257,11 +293,11 @@ def _start_worker(tmp: pathlib.Path, k: int):
     return proc, k, out, err
 
 
-def _collect(proc: subprocess.Popen, k: int, out: pathlib.Path, err: pathlib.Path
+def _collect(proc: subprocess.Popen, k: int, out: pathlib.Path, err: pathlib.Path, grace_s: float = WORKER_GRACE_S
              ) -> tuple[LabelledCrops | None, str]:
-    """Worker ``k``'s labelled views, or ``None`` and what went wrong."""
+    """Worker ``k``'s labelled views, or ``None`` and what went wrong (killed after ``grace_s`` more seconds)."""
     try:
-        rc = proc.wait(timeout=WORKER_GRACE_S)
+        rc = proc.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
@@ -286,7 +322,9 @@ def _worker_main(job_path: str, out_path: str) -> None:
     est = RenderCompareEstimator(job["mesh"], job["config"])
     claims = pathlib.Path(job_path).parent / "claims"  # shared with the parent and the other workers
     owner = pathlib.Path(out_path).stem.removeprefix("out")
-    res = label_in_process(job["part"], est, claimed_views(claims, job["n"], owner=owner), job["seed"], job["settings"])
+    with open(pathlib.Path(job_path).parent / f"progress{owner}", "ab", buffering=0) as progress:
+        res = label_in_process(job["part"], est, claimed_views(claims, job["n"], owner=owner), job["seed"],
+                               job["settings"], tick=lambda: progress.write(b"."))
     tmp = pathlib.Path(out_path).with_suffix(".partial.npz")
     np.savez(tmp, index=res.index, crops=res.crops, entropy=res.entropy, wrong=res.wrong, state=res.state,
              seconds=time.perf_counter() - t0)
