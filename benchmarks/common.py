@@ -55,30 +55,14 @@ def provenance(module: str) -> str:
     )
 
 
-#: Sections of a result ``.md`` from the first line that starts with this to the end are notes
-#: written by hand about the runs (dated, saying which run they are about): a rewrite keeps them.
-NOTES_HEADING = "## Notes"
-
-
-def hand_notes(md_path: pathlib.Path) -> str:
-    """The hand-written notes of an existing result file (from its first ``## Notes`` heading to
-    the end), or ``""``."""
-    if not md_path.exists():
-        return ""
-    lines = md_path.read_text().splitlines(keepends=True)
-    for i, line in enumerate(lines):
-        if line.startswith(NOTES_HEADING):
-            return "".join(lines[i:])
-    return ""
-
-
 def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object]], intro: str,
                 out_dir: pathlib.Path | None = None, sections: Sequence[str] = ()) -> tuple[pathlib.Path, pathlib.Path]:
     """Write ``<name>.csv`` and ``<name>.md`` (intro + markdown table + ``sections``, markdown
-    text after the table) into ``out_dir``.
+    text after the table) into ``out_dir`` (default: :data:`RESULTS_DIR`), replacing both files.
 
-    A rewrite keeps the hand-written notes of the file it replaces (:func:`hand_notes`) after the
-    new content, so rerunning a benchmark does not drop what was written about earlier runs."""
+    Returns:
+        The paths of the csv and markdown files written.
+    """
     out = pathlib.Path(out_dir or RESULTS_DIR)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / f"{name}.csv", out / f"{name}.md"
@@ -95,20 +79,13 @@ def write_table(name: str, header: Sequence[str], rows: Sequence[Sequence[object
 
 
 def write_markdown(md_path: pathlib.Path, text: str) -> pathlib.Path:
-    """Write the generated ``text`` to ``md_path`` followed by the hand-written notes of the file it
-    replaces (:func:`hand_notes`), so that a rerun does not drop what was written about earlier runs.
+    """Write the generated ``text`` to ``md_path`` (ending it with a newline), replacing the file.
 
-    Raises:
-        ValueError: a line of ``text`` starts with :data:`NOTES_HEADING`, which would make the next
-            rerun keep generated text as notes.
+    Returns:
+        ``md_path``.
     """
     md_path = pathlib.Path(md_path)
-    if any(line.startswith(NOTES_HEADING) for line in text.splitlines()):
-        raise ValueError(f"a generated section of {md_path.name} starts a line with {NOTES_HEADING!r}, "
-                         "which marks the hand-written notes: name it otherwise")
-    text = text if text.endswith("\n") else text + "\n"
-    notes = hand_notes(md_path)
-    md_path.write_text(text + ("\n" + notes if notes else ""))
+    md_path.write_text(text if text.endswith("\n") else text + "\n")
     return md_path
 
 

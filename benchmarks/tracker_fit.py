@@ -160,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
     ap.add_argument("--seed", type=int, default=0, help="the diffusion sampling noise")
     ap.add_argument("--out", type=pathlib.Path, default=None,
-                    help="also write this markdown table (a rewrite keeps the file's hand-written notes, "
-                         "from its first '## Notes' heading on)")
+                    help="also write this markdown table (replacing the file)")
     ap.add_argument("--ridge-train-root", type=pathlib.Path, default=None,
                     help="also score a ridge regression fitted on this dataset (how predictable the targets are)")
     ap.add_argument("--ridge-train-repo-id", default=None)

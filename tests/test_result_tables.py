@@ -1,52 +1,35 @@
-"""benchmarks.common.write_table / write_markdown: a rerun rewrites the generated table and keeps the
-hand notes."""
+"""benchmarks.common.write_table / write_markdown: a result file holds exactly what its benchmark
+generates, and a rerun replaces it whole."""
 
 from __future__ import annotations
 
-import pytest
-
-from benchmarks.common import hand_notes, write_markdown, write_table
-
-NOTES = "## Notes (added by hand 2026-12-18)\n\n- the first run's seed 21 failed for every method\n"
+from benchmarks.common import write_markdown, write_table
 
 
-def test_a_rewrite_replaces_the_table_and_keeps_the_hand_notes(tmp_path):
+def test_a_table_file_is_the_intro_the_table_and_the_sections(tmp_path):
+    csv_path, md = write_table("t", ["method", "SR"], [["a", 0.5], ["b", 1234.5]], "# T\n\n- run 1\n", tmp_path,
+                               sections=["\n## Failed trials\n\n| a | 21 |"])
+    assert md.read_text() == ("# T\n\n- run 1\n\n| method | SR |\n|---|---|\n| a | 0.5 |\n| b | 1234 |\n"
+                              "\n## Failed trials\n\n| a | 21 |\n")
+    assert csv_path.read_text().splitlines() == ["method,SR", "a,0.5", "b,1234.5"]
+
+
+def test_a_rerun_replaces_the_whole_file(tmp_path):
+    """Text added to a result file by hand does not survive a rerun: the file is what the run writes."""
     _, md = write_table("t", ["method", "SR"], [["a", 0.5]], "# T\n\n- run 1", tmp_path,
                         sections=["\n## Failed trials\n\n| a | 21 |"])
-    md.write_text(md.read_text() + "\n" + NOTES)
-    assert hand_notes(md) == NOTES
-
-    csv_path, md = write_table("t", ["method", "SR"], [["a", 0.75]], "# T\n\n- run 2", tmp_path,
-                               sections=["\n## Failed trials\n\n(none)"])
-    text = md.read_text()
-    assert "run 2" in text and "0.75" in text
-    assert "run 1" not in text and "| a | 0.5 |" not in text and "| a | 21 |" not in text
-    assert text.endswith(NOTES)  # kept, after the new generated sections
-    assert text.index("## Failed trials") < text.index("## Notes")
+    md.write_text(md.read_text() + "\n## Notes (by hand)\n\n- seed 21 failed\n")
+    csv_path, md2 = write_table("t", ["method", "SR"], [["a", 0.75]], "# T\n\n- run 2", tmp_path,
+                                sections=["\n## Failed trials\n\n(none)"])
+    assert md2 == md
+    assert md.read_text() == "# T\n\n- run 2\n\n| method | SR |\n|---|---|\n| a | 0.75 |\n\n## Failed trials\n\n(none)\n"
     assert csv_path.read_text().splitlines() == ["method,SR", "a,0.75"]
 
 
-def test_a_generated_section_may_not_look_like_the_notes(tmp_path):
-    with pytest.raises(ValueError, match="hand-written notes"):
-        write_table("t", ["m"], [["a"]], "# T", tmp_path, sections=["## Notes on the method"])
-
-
-def test_a_file_without_notes_has_none(tmp_path):
-    _, md = write_table("t", ["m"], [["a"]], "# T", tmp_path)
-    assert hand_notes(md) == "" and hand_notes(tmp_path / "missing.md") == ""
-
-
-def test_a_markdown_only_rewrite_keeps_the_hand_notes(tmp_path):
-    """benchmarks.tracker_fit writes its markdown with write_markdown: a rerun into the same file
-    replaces the generated part and keeps every hand section after the first notes heading."""
+def test_write_markdown_writes_the_text_and_ends_it_with_a_newline(tmp_path):
     md = tmp_path / "fit.md"
-    write_markdown(md, "# Fit\n\n| a | 1 |")
-    extra = "\n## How predictable the targets are (by hand)\n\n- ridge 60.9 mm\n"
-    md.write_text(md.read_text() + "\n" + NOTES + extra)
-    write_markdown(md, "# Fit\n\n| a | 2 |\n")
-    text = md.read_text()
-    assert text.startswith("# Fit\n\n| a | 2 |\n") and "| a | 1 |" not in text
-    assert text.endswith(NOTES + extra)
-    with pytest.raises(ValueError, match="hand-written notes"):
-        write_markdown(md, "# Fit\n\n## Notes made by the generator")
-    assert md.read_text() == text  # a refused rewrite leaves the file as it was
+    md.write_text("# Fit\n\n| a | 1 |\n\n## Notes\n\n- old\n")
+    assert write_markdown(md, "# Fit\n\n| a | 2 |") == md
+    assert md.read_text() == "# Fit\n\n| a | 2 |\n"
+    write_markdown(md, "# Fit\n\n## Notes on the method\n")  # any heading is generated text like the rest
+    assert md.read_text() == "# Fit\n\n## Notes on the method\n"
