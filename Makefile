@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml requirements.lock scripts/bootstrap_venv.sh
 
 demo: setup
 	$(PY) -m activepose_envs.assets
-	$(PY) -m activepose_envs.demo
+	$(PY) -m activepose_apps.demo
 
 test: setup
 	$(PY) -m activepose_envs.assets

@@ -48,6 +48,7 @@ from .camera import D435_COLOR_640x480, CameraIntrinsics
 from .depth_noise import depth_rms_error_m
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .objects import Part
+from .progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -241,11 +242,14 @@ def _compute_rest(part: Part, T_rest: NDArray, config: ResolvabilityConfig, symm
     centre = T_rest[:3, :3] @ part.mesh.bounds.mean(axis=0) + T_rest[:3, 3]
     if len(S):
         scene = ObjectScene(part.mesh, ObjectSceneConfig(max_size=(intrinsics.width, intrinsics.height)))
+        bar = progress_bar(len(dirs), f"resolvability of {part.name} (a resting pose)", unit="view")
         try:
             for k, d in enumerate(dirs):
                 T_cam_world = invert(look_at(centre + config.standoff * d, centre))
                 resolves[k], min_px[k] = view_resolves(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics, config)
+                bar.update(1)
         finally:
+            bar.close()
             scene.close()
     return RestResolvability(dirs, resolves, min_px, len(S))
 

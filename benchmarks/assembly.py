@@ -69,9 +69,9 @@ def _setup(method_name: str, job: dict):
 #: Bumped when a change outside this file makes earlier trials incomparable; only trials of
 #: the current version are resumed and tabulated. 2: the assessor judges real crops in its
 #: training distribution (ObjectScene lighting fix) and the estimator's final polish (v1 trials
-#: archived in results/archive/). 3: the tracking view is chosen over the full circle of
+#: in git history). 3: the tracking view is chosen over the full circle of
 #: azimuths and, when the camera-first view sees < 30 % of the socket, after the carry (v2
-#: trials stay in the jsonl, not tabulated; v2 table in results/archive/assembly_v2.md).
+#: trials stay in the jsonl, not tabulated).
 #: 4: for that carry the camera also waits at its home posture when the carry would hit it
 #: where it was (v3: commit 759e7fe's table, same session). 5: the embedded assessor is trained
 #: on 840 views (was 360), so every method whose estimation asks it (Random-NBV, ActivePose) is
@@ -79,17 +79,16 @@ def _setup(method_name: str, job: dict):
 #: 6: the manipulation arm's insertion steps avoid collisions (mink's CollisionAvoidanceLimit in
 #: ``ArmIK.step_towards``; a low socket had link 5 pressed on the table and the peg dragged into a
 #: jam), which every method's insertion runs: all rerun. 7: they avoid the static geometry only
-#: (in 6 also the sensing arm, so the manipulation arm gave way to a nearby camera: results/
-#: archive/assembly_v6.md). 8: the insertion controller goes on descending when the socket's
+#: (in 6 also the sensing arm, so the manipulation arm gave way to a nearby camera). 8: the insertion controller goes on descending when the socket's
 #: walls hide the peg inside the hole (``InsertionConfig.blind_depth``; it held until the env
-#: called a pose-loss: archive/assembly_v7*.md). 9: those steps leave the socket out of the
+#: called a pose-loss). 9: those steps leave the socket out of the
 #: avoided geometry (the hand was kept 5 mm off its top: 73 of v8's 514 seated trials stopped at
-#: 28.2-28.4 of 30 mm, one at 27.9 failed; archive/assembly_v8*.md). 10: the first tracking
+#: 28.2-28.4 of 30 mm, one at 27.9 failed). 10: the first tracking
 #: view is searched at more camera distances when the nominal one sees too little of the socket
 #: (``PegInHoleConfig.tracking_standoffs``; seed 21's socket was never tracked by any wrist-camera
-#: method: archive/assembly_v9*.md). 11: that wider search only for the view chosen after the
+#: method). 11: that wider search only for the view chosen after the
 #: carry (before it, the nominal distance; v10 took 52 cm views before the carry that the
-#: hand then hid the peg from: seeds 36, 54; archive/assembly_v10*.md). 12: the embedded
+#: hand then hid the peg from: seeds 36, 54). 12: the embedded
 #: assessor's geometry stage (``EmbeddedConfig.view_state``, on by default): the methods whose
 #: estimation asks the assessor (Random-NBV, ActivePose and its variants) are rerun; the others
 #: keep their version 11 trials. 13: ``activepose`` is the default posterior agent (Alg. 1 is

@@ -205,8 +205,8 @@ def _agent(ctx: dict, method: str, assessor_kind: str):
 
 #: Bumped when a change outside this file makes earlier trials incomparable; only trials of
 #: the current version are resumed and tabulated. 2: the embedded assessor is trained on
-#: renders lit like the workcell (v1 trials: the ObjectScene lighting bug, archived in
-#: results/archive/). 3: the embedded assessor is trained on 840 views (was 360): every method
+#: renders lit like the workcell (v1 trials: the ObjectScene lighting bug, kept in git
+#: history). 3: the embedded assessor is trained on 840 views (was 360): every method
 #: but Fixed-View asks it (the stop rule p_amb < tau), so they are rerun; Fixed-View's version 2
 #: trials still stand (:data:`CARRIED`). 4: the embedded assessor's geometry stage
 #: (``EmbeddedConfig.view_state``, on by default): again every method but Fixed-View is rerun.

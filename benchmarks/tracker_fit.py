@@ -1,7 +1,7 @@
 """Open-loop fit of a diffusion tracker to recorded demonstrations.
 
     python -m benchmarks.tracker_fit --dataset-root data/heldout --repo-id local/heldout
-        [--checkpoint checkpoints/diffusion_tracker/pretrained_model ...] [--every 5] [--episodes N]
+        [--checkpoint policies/tracking/pretrained/diffusion_tracker/pretrained_model ...] [--every 5] [--episodes N]
         [--seed 0] [--out benchmarks/results/tracker_fit.md]
         [--ridge-train-root data/train --ridge-train-repo-id local/train]
 

@@ -2,7 +2,7 @@
 
     python -m benchmarks.tracking [--methods pose_servo,world_camera,diffusion,diffusion_paper] [--scenarios linear,circular,occlusion,random]
         [--objects flange,keyed_shaft,bolt_plate,peg] [--trials 20] [--seed 10000] [--workers 2] [--out DIR] [--backend process|ray] [--address auto]
-        [--checkpoint checkpoints/diffusion_tracker/pretrained_model] [--tracker-samples 2] [--inference-steps 8]
+        [--checkpoint policies/tracking/pretrained/diffusion_tracker/pretrained_model] [--tracker-samples 2] [--inference-steps 8]
         [--combine mean|medoid] [--execute prefix|tail] [--executed-tail 5] [--replan-every 2]
 
 Methods: ``pose_servo``, ``world_camera`` (the classical baselines), ``diffusion`` (ours: the
@@ -201,7 +201,7 @@ def expert_caption(opts: dict) -> str:
             "with its default options (it aims ahead on the manipulation plan and picks among random directions)")
     return ("The expert is the privileged scripted teleoperator (`policies.tracking.expert.ScriptedExpert`) "
             f"{what}, shown as a reference, not a baseline; the expert that recorded the shipped checkpoint's "
-            "demonstrations is named in `checkpoints/diffusion_tracker/README.md`.")
+            "demonstrations is named in `policies/tracking/pretrained/diffusion_tracker/README.md`.")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,9 +26,9 @@
 # (python -m policies.teleop.resample --src ROOT --dst ROOT_20HZ --factor 2) and add
 # --policy.observation_stride=2: the H observed frames stay one control period apart while the K
 # predicted poses are half a period apart, so the executed last k_h are the next k_h periods' poses
-# (the shipped checkpoint; checkpoints/diffusion_tracker/README.md).
+# (the shipped checkpoint; policies/tracking/pretrained/diffusion_tracker/README.md).
 # Optimiser: AdamW, batch 40, lr 3e-4 (paper); the paper trains 2,000 epochs, far beyond these
-# 2 CPU cores: STEPS is the budget actually run (see checkpoints/diffusion_tracker/).
+# 2 CPU cores: STEPS is the budget actually run (see policies/tracking/pretrained/diffusion_tracker/).
 #
 # INIT_FROM=<pretrained_model folder> starts from that checkpoint's weights instead of random ones
 # (--policy.pretrained_path; the policy config is built from these arguments as for a fresh run,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import activepose_envs  # noqa: F401
-from activepose_envs.inspect import (ASSEMBLY_POLICIES, ESTIMATION_AGENTS, make_env_and_policy, run_episode)
-from activepose_envs.inspect import main as inspect_main
+from activepose_apps.inspect import (ASSEMBLY_POLICIES, ESTIMATION_AGENTS, make_env_and_policy, run_episode)
+from activepose_apps.inspect import main as inspect_main
 from activepose_envs.viz import RecorderConfig, RerunRecorder
 from activepose_envs.viz.recorder import HYPOTHESIS_ALPHA, score_colors
 

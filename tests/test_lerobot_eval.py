@@ -21,7 +21,7 @@ av = pytest.importorskip("av")
 pytest.importorskip("lerobot")
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-CHECKPOINT = REPO / "checkpoints" / "diffusion_tracker" / "pretrained_model"
+from policies.tracking.diffusion import DEFAULT_CHECKPOINT as CHECKPOINT  # noqa: E402  (the shipped checkpoint)
 LEROBOT_EVAL = pathlib.Path(sys.executable).parent / "lerobot-eval"
 N_EPISODES = 3
 EPISODE_LENGTH = 50  # control steps (5 s at 10 Hz): the shipped tracker keeps some linear motions this fast, not all

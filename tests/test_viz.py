@@ -13,8 +13,8 @@ import activepose_envs  # noqa: F401
 from activepose_envs.envs import action_from_poses
 from activepose_envs.envs.tracking import TrackingConfig
 from activepose_envs.geometry import vec9_to_pose
-from activepose_envs.inspect import main as inspect_main
-from activepose_envs.inspect import make_env_and_policy, run_episode
+from activepose_apps.inspect import main as inspect_main
+from activepose_apps.inspect import make_env_and_policy, run_episode
 from activepose_envs.viz import RecorderConfig, RerunRecorder
 from activepose_envs.viz.scene import simplify_mesh
 from activepose_envs.workcell import T_FLANGE_CAM

@@ -32,8 +32,8 @@ from ..camera import D435_COLOR_640x480, CameraIntrinsics
 from ..depth_noise import D435NoiseConfig
 from ..geometry import invert, look_at
 from ..object_scene import ObjectScene
-from ..objects import Part
-from ..objects import StablePoses
+from ..objects import Part, StablePoses
+from ..progress import progress_bar
 from .crops import object_crop
 from .protocol import Observation, PoseEstimator
 
@@ -192,6 +192,7 @@ def _compute(part: Part, estimator: PoseEstimator, config: CanonicalConfig, key:
     crops = np.zeros((config.K, config.crop_size, config.crop_size, 3), dtype=np.uint8)
     d.mkdir(parents=True, exist_ok=True)
     scene = ObjectScene(part.mesh)
+    bar = progress_bar(config.K, f"canonical views of {part.name} (rest pose {config.stable_index})", unit="view")
     try:
         for k, v in enumerate(dirs):
             eye = centre_world[:3] + config.standoff * v
@@ -207,15 +208,16 @@ def _compute(part: Part, estimator: PoseEstimator, config: CanonicalConfig, key:
             if mask.any():
                 crops[k] = object_crop(frame.rgb, mask, config.crop_size)
             Image.fromarray(frame.rgb).save(d / f"view{k:03d}_rgb.png")
+            bar.update(1)
     finally:
+        bar.close()
         scene.close()
     order = np.argsort(entropies, kind="stable")
     U = order[: config.K_u]
     A = order[::-1][: config.K_a]
     cv = CanonicalViews(part.name, key, config, T_rest, dirs, T_cam_obj, entropies, crops, U.astype(np.int64),
                         A.astype(np.int64), d, time.perf_counter() - t0, False)
-    _save(cv)
-    return cv
+    return cv  # stored by canonical_views (load_or_build)
 
 
 def _save(cv: CanonicalViews) -> None:

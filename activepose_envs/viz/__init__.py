@@ -5,7 +5,7 @@ meshes and body poses, wrist and world cameras with RGB, depth and mask, the est
 the tracker's pose, metrics and events) to an ``.rrd`` file, a spawned viewer or a served
 web viewer; agents add their own internals with :meth:`RerunRecorder.log_extras`. The
 entity-path layout is documented in :mod:`activepose_envs.viz.recorder`; ``python -m
-activepose_envs.inspect`` records one episode from the command line.
+activepose_apps.inspect`` records one episode from the command line.
 """
 
 from .recorder import RecorderConfig, RerunRecorder, StepEvent, VizSource, default_blueprint

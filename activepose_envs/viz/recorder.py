@@ -200,7 +200,7 @@ ExtraHandler = Callable[["RerunRecorder", Any], None]
 
 
 class VizSource(Protocol):
-    """What a policy may implement to have :mod:`activepose_envs.inspect` log its internals."""
+    """What a policy may implement to have :mod:`activepose_apps.inspect` log its internals."""
 
     def viz_extras(self) -> Iterable[tuple[str, Any]]: ...
 

@@ -6,7 +6,7 @@ estimator's entropy and its top-1 error are the labels, and the renderer's state
 (:func:`~policies.assessors.view_state.state_row`) is kept with them for the geometry stage.  That is the whole training cost, so
 :func:`label_training_views` spreads the views over ``workers`` processes (one estimator
 thread each; two processes label ~25 % more views per second on two cores than one process
-with two estimator threads, measured in the module's benchmark notes in ambiguity.md).
+with two estimator threads, measured in docs/experiments/ambiguity.md).
 
 **Any number of workers gives the same views and labels.**  View ``i`` is drawn from its own
 generator ``np.random.default_rng([seed, i])`` (pose, camera and depth noise), and the

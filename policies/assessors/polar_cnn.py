@@ -15,7 +15,7 @@ one-cycle learning-rate schedule, ``epochs`` passes over the crops, seeded (its 
 generator; the global torch RNG is left untouched).  No pretrained weights, nothing to download:
 ~20 s for ~700 crops on two cores with the default sizes; ~3 ms per 12 crops at inference.
 Polar sampling was chosen over a Cartesian CNN with quarter-turn test-time augmentation
-(measured in ``benchmarks/results/ambiguity.md``'s notes): the same accuracy at a quarter of the
+(measured in ``docs/experiments/ambiguity.md``): the same accuracy at a quarter of the
 inference cost, and its invariance is exact rather than averaged.
 """
 

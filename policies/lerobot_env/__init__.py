@@ -1,7 +1,7 @@
 """``lerobot-eval`` support: the ActivePose tracking environments as a LeRobot ``EnvConfig``.
 
     lerobot-eval --env.discover_packages_path=policies.lerobot_env --env.type=activepose \\
-        --env.task=TrackLinear-v0 --policy.path=checkpoints/diffusion_tracker/pretrained_model \\
+        --env.task=TrackLinear-v0 --policy.path=policies/tracking/pretrained/diffusion_tracker/pretrained_model \\
         --policy.device=cpu --eval.n_episodes=4 --eval.batch_size=1
 
 ``--env.discover_packages_path`` makes LeRobot import this module, which registers the
@@ -10,7 +10,7 @@
 ``observation.environment_state``, the dataset features of the recorded demonstrations;
 ``info["is_success"]`` is LeRobot's success signal. ``--env.episode_length`` (control steps,
 10 Hz; 200 = the benchmark's 20 s) is the length of the scenario itself: its motion is planned over
-the episode (as ``python -m activepose_envs.inspect --steps``), so a shorter episode is the same
+the episode (as ``python -m activepose_apps.inspect --steps``), so a shorter episode is the same
 kind of motion, faster, and succeeds when the part is still tracked at its end (the occluder of
 ``TrackOcclusion-v0`` passes 6-12 s in, so that task needs 130 steps or more). The videos
 ``lerobot-eval`` writes (``<output_dir>/videos/<env type>_0/eval_episode_<i>.mp4``, the first 10

@@ -210,6 +210,19 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     for msg in reconcile_progress(progress, recorder.num_episodes):
         print(f"progress: {msg}", file=sys.stderr, flush=True)
+    from activepose_envs.progress import progress_bar
+
+    def _done(sc: str) -> int:
+        return progress.get(f"{args.object}/{sc}", progress.get(sc, {}) if args.object == "flange" else {}).get("saved", 0)
+
+    bar = progress_bar(sum(max(0, args.episodes - _done(sc)) for sc in scenarios), f"recording {args.object}",
+                       unit="episode")
+
+    def say(msg: str) -> None:
+        bar.clear()
+        print(msg, flush=True)
+        bar.refresh()
+
     try:
         for sc in scenarios:
             env = gym.make(SCENARIO_IDS[sc], object=args.object,
@@ -236,18 +249,19 @@ def main(argv: list[str] | None = None) -> int:
                                                   executor=executor, max_steps=args.max_steps)
                     out_saved = out.saved
                     st = executor.stats
-                    print(f"{args.object} {sc}: seed {seed}: saved ({out.frames} frames, "
-                          f"{'success' if out.success else 'pose-loss'}; expert drove {100 * st.expert_fraction:.0f} %, "
-                          f"{st.takeovers} take-overs {st.reasons})", flush=True)
+                    say(f"{args.object} {sc}: seed {seed}: saved ({out.frames} frames, "
+                        f"{'success' if out.success else 'pose-loss'}; expert drove {100 * st.expert_fraction:.0f} %, "
+                        f"{st.takeovers} take-overs {st.reasons})")
                 else:
                     out = recorder.record_episode(env, ScriptedExpert(env, expert_cfg, seed=seed), seed=seed, task=TASKS[sc],
                                                   perturbation=perturbation, max_steps=args.max_steps)
                     out_saved = out.saved
-                    print(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
-                          f"({out.frames} frames)", flush=True)
+                    say(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
+                        f"({out.frames} frames)")
                 tries += 1
                 done["next_seed"] = seed + 1
                 if out_saved:
+                    bar.update(1)
                     done["saved"] += 1
                     done["episodes"] = done.get("episodes", []) + [episode_index]
                 progress[key] = done
@@ -259,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\ninterrupted: finished episodes are kept; run the same command again to resume", file=sys.stderr)
         return 130
     finally:
+        bar.close()
         recorder.finalize()
     print(f"dataset: {args.root.resolve()} ({recorder.num_episodes} episodes)")
     print(f"view it: lerobot-dataset-viz --repo-id {args.repo_id} --root {args.root} --episode-index 0")

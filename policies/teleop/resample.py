@@ -112,6 +112,9 @@ def resample_dataset(src: str | os.PathLike, dst: str | os.PathLike, factor: int
                                 robot_type=ds.meta.robot_type or "dual_panda_activepose", use_videos=False)
     frames = 0
     episodes = np.unique(cols["episode_index"])
+    from activepose_envs.progress import progress_bar
+
+    bar = progress_bar(len(episodes), f"resampling to {int(ds.meta.fps) * int(factor)} fps", unit="episode")
     try:
         for e in episodes:
             idx = np.where(cols["episode_index"] == e)[0]
@@ -121,7 +124,9 @@ def resample_dataset(src: str | os.PathLike, dst: str | os.PathLike, factor: int
                 out.add_frame({STATE: ep[STATE][f], ENV: ep[ENV][f], ACTION: ep[ACTION][f], "task": task})
             out.save_episode()
             frames += len(ep[STATE])
+            bar.update(1)
     finally:
+        bar.close()
         out.finalize()
     return {"episodes": int(len(episodes)), "frames": frames,
             "fps": int(ds.meta.fps) * int(factor)}

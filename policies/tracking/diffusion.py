@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 from activepose_envs.geometry import interpolate_pose, pose_to_vec9, rotation_log, vec9_to_pose
 
 #: The checkpoint shipped with the project (made by scripts/train_tracker.sh).
-DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion_tracker" / "pretrained_model"
+#: The shipped checkpoint (installed with the package; its README.md and train.log beside it).
+DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "pretrained" / "diffusion_tracker" / "pretrained_model"
 
 @functools.lru_cache(maxsize=8)
 def _digest_of(weights: pathlib.Path, size: int, mtime_ns: int) -> str:
@@ -222,7 +223,7 @@ class DiffusionTracker:
         if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
             raise FileNotFoundError(
                 f"{path} is not a LeRobot pretrained_model folder (config.json + model.safetensors); "
-                "train one with scripts/train_tracker.sh or use the shipped checkpoints/diffusion_tracker/pretrained_model")
+                "train one with scripts/train_tracker.sh or use the shipped policies/tracking/pretrained/diffusion_tracker/pretrained_model")
         self.config = config
         self.checkpoint = path
         policy_type = PreTrainedConfig.from_pretrained(path).type

@@ -11,7 +11,7 @@ ends with the final pose error. Everything is saved for inspection: a rerun reco
 the chosen NBV) and PNGs of every real view.
 
 Then one tracking episode (``ActivePose/TrackLinear-v0``) runs with the shipped
-diffusion-policy checkpoint (``checkpoints/diffusion_tracker``, made by ``lerobot-train``)
+diffusion-policy checkpoint (``policies/tracking/pretrained/diffusion_tracker``, made by ``lerobot-train``)
 and its outcome is printed (``--skip-tracking`` leaves it out).
 
 On a fresh machine the first run trains and caches the part's embedded assessor (about a

@@ -1,12 +1,12 @@
-"""``python -m activepose_envs.inspect`` / ``activepose-inspect``: record one episode to rerun.
+"""``python -m activepose_apps.inspect`` / ``activepose-inspect``: record one episode to rerun.
 
 ::
 
-    python -m activepose_envs.inspect --env ActivePose/Estimation-v0 --policy activepose --out episode.rrd
-    python -m activepose_envs.inspect --env ActivePose/Estimation-v0 --policy entropy_nbv --object peg --seed 3
-    python -m activepose_envs.inspect --env ActivePose/PegInHole-v0 --policy activepose --out peg.rrd
-    python -m activepose_envs.inspect --env ActivePose/TrackOcclusion-v0 --policy expert --steps 80 --spawn
-    python -m activepose_envs.inspect --dataset data/activepose_tracking --episode 3 --out demo3.rrd
+    python -m activepose_apps.inspect --env ActivePose/Estimation-v0 --policy activepose --out episode.rrd
+    python -m activepose_apps.inspect --env ActivePose/Estimation-v0 --policy entropy_nbv --object peg --seed 3
+    python -m activepose_apps.inspect --env ActivePose/PegInHole-v0 --policy activepose --out peg.rrd
+    python -m activepose_apps.inspect --env ActivePose/TrackOcclusion-v0 --policy expert --steps 80 --spawn
+    python -m activepose_apps.inspect --dataset data/activepose_tracking --episode 3 --out demo3.rrd
     rerun episode.rrd
 
 Policies:
@@ -88,7 +88,7 @@ class CandidateTourPolicy:
     """
 
     def __init__(self, env, n_views: int = 3, seed: int = 0, candidates: int = 8):
-        from .candidates import CandidateConfig, CandidateGenerator
+        from activepose_envs.candidates import CandidateConfig, CandidateGenerator
 
         self.env = env.unwrapped
         self.n_views = int(n_views)
@@ -119,8 +119,8 @@ class CandidateTourPolicy:
         return T[:3, :3] @ p_cam + T[:3, 3]
 
     def act(self, obs: dict[str, Any]) -> dict[str, Any]:
-        from .candidates import view_angle_deg
-        from .envs import action_from_poses
+        from activepose_envs.candidates import view_angle_deg
+        from activepose_envs.envs import action_from_poses
 
         if self._T_true is None:
             raise RuntimeError("CandidateTourPolicy.reset(obs, info) must be called first")
@@ -167,7 +167,7 @@ def make_estimation_agent(method: str, part, *, assessor=None, estimator=None, w
     from policies.estimation.baselines import ACTIVEPOSE_VARIANTS
 
     if estimator is None:
-        from .perception import RenderCompareEstimator
+        from activepose_envs.perception import RenderCompareEstimator
 
         estimator = RenderCompareEstimator(part)
     base, variant = method, None
@@ -222,7 +222,7 @@ class _OracleAct:
         self._T = np.asarray(info["privileged"]["T_base_obj"], dtype=float)
 
     def act(self, obs: dict[str, Any]) -> dict[str, Any]:
-        from .envs import action_from_poses
+        from activepose_envs.envs import action_from_poses
 
         return action_from_poses(obs["camera_pose"], self._T, stop=True)
 
@@ -294,7 +294,7 @@ def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: 
             raise ValueError(f"policy {policy!r} does not apply to {env_id}; choose one of {ASSEMBLY_POLICIES}")
         from policies.assembly.methods import METHODS, make_camera_policy
 
-        from .envs.peg_in_hole import PegInHoleConfig
+        from activepose_envs.envs.peg_in_hole import PegInHoleConfig
 
         m = METHODS[policy]
         kw: dict[str, Any] = dict(size_kw, tracker_camera=m.tracker_camera, nbv_budget=views, disable_env_checker=True)
@@ -329,7 +329,7 @@ def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: 
             raise ValueError(f"policy {policy!r} does not apply to {env_id}; choose one of {TRACKING_POLICIES}")
         from policies.tracking import PoseServoPolicy, ScriptedExpert, WorldCameraPolicy
 
-        from .envs.tracking import TrackingConfig
+        from activepose_envs.envs.tracking import TrackingConfig
 
         kwargs: dict[str, Any] = {"object": obj}
         if steps is not None:
@@ -387,7 +387,7 @@ def _image_size(text: str) -> tuple[int, int]:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {text!r}") from None
-    from .camera import validate_image_size
+    from activepose_envs.camera import validate_image_size
 
     try:
         return validate_image_size((w, h))
@@ -397,7 +397,7 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def recorder_config(args: argparse.Namespace):
     """The :class:`~activepose_envs.viz.recorder.RecorderConfig` of the command's image flags."""
-    from .viz.recorder import RecorderConfig
+    from activepose_envs.viz.recorder import RecorderConfig
 
     return RecorderConfig(render_size=args.render_size, image_every=args.image_every, depth=not args.no_depth,
                           mask=not args.no_mask, depth_every=args.depth_every, mask_every=args.mask_every,
@@ -409,7 +409,10 @@ def _replay(ap: argparse.ArgumentParser, args: argparse.Namespace, out: pathlib.
     if args.serve:
         ap.error("--dataset writes an .rrd (--out) or streams to a spawned viewer (--spawn); --serve is not supported")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from .viz.dataset import ReplayConfig, replay_episode
+    from policies.media import configure_video_backend
+
+    configure_video_backend()  # one line, not torchcodec's traceback, where FFmpeg's libraries are missing
+    from activepose_envs.viz.dataset import ReplayConfig, replay_episode
 
     t0 = time.perf_counter()
     try:
@@ -479,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "fixed_view+pose_servo" if "PegInHole" in args.env else "expert")
 
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from .viz.recorder import RerunRecorder
+    from activepose_envs.viz.recorder import RerunRecorder
 
     try:
         env, policy = make_env_and_policy(args.env, policy_name, obj=args.object, seed=args.seed, steps=args.steps,
