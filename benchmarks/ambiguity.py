@@ -64,53 +64,9 @@ import warnings
 import numpy as np
 from PIL import Image, ImageDraw
 
-from .common import RESULTS_DIR, provenance, write_table
-
-LIBRARY = ("flange", "keyed_shaft", "bolt_plate", "peg")
-
-
-def write_hex_bar(path: pathlib.Path) -> pathlib.Path:
-    """A near-symmetric unseen part, as an STL in millimetres: a hexagonal bar (36 mm across
-    flats, 56 mm long) with ONE 12 x 12 mm pocket, 6 mm deep, in one flat, 10 mm from one end.
-    Without the pocket it has the 12 symmetries of a hexagonal prism, so every view that
-    does not show the pocket is ambiguous."""
-    import trimesh
-
-    from activepose_envs.geometry import make_pose
-
-    bar = trimesh.creation.cylinder(radius=36.0 / np.sqrt(3.0), height=56.0, sections=6)  # a vertex at 0 deg
-    a = np.radians(30.0)  # a flat's normal
-    centre = 18.0 * np.array([np.cos(a), np.sin(a), 0.0]) + np.array([0.0, 0.0, 28.0 - 10.0 - 6.0])
-    pocket = trimesh.creation.box([12.0, 12.0, 12.0],
-                                  transform=make_pose(trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3],
-                                                      centre))
-    mesh = trimesh.boolean.difference([bar, pocket], engine="manifold")
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(path)
-    return path
-
-
-def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
-    """P(score_pos > score_neg) + 0.5 P(tie); NaN when a class is empty."""
-    pos, neg = np.asarray(pos, float), np.asarray(neg, float)
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    allv = np.concatenate([pos, neg])
-    order = allv.argsort(kind="mergesort")
-    ranks = np.empty(len(allv))
-    sorted_v = allv[order]
-    # average ranks for ties
-    i = 0
-    while i < len(allv):
-        j = i
-        while j + 1 < len(allv) and sorted_v[j + 1] == sorted_v[i]:
-            j += 1
-        ranks[order[i:j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    r = ranks[: len(pos)].sum()
-    return float((r - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
-
+from .common import LIBRARY, RESULTS_DIR, provenance, write_table
+from .metrics import auroc, bootstrap_auroc, top1_wrong
+from .unseen_parts import write_bracket, write_hex_bar
 
 def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> tuple[float, list[tuple[float, float, int]]]:
     """ECE and (mean p, observed rate, count) per equal-width bin."""
@@ -149,16 +105,6 @@ def draw_reliability(panels: list[tuple[str, list[tuple[float, float, int]], flo
     img.save(path)
 
 
-def top1_wrong(T_est: np.ndarray, T_true: np.ndarray) -> bool:
-    """Whether an estimate misses the true pose by more than the env's success tolerance
-    (> 5 mm or > 5 deg, plain pose error)."""
-    from activepose_envs.envs.estimation import SUCCESS_ROT_TOL_DEG, SUCCESS_TRANS_TOL
-    from activepose_envs.geometry import pose_error
-
-    dt, dr = pose_error(T_est, T_true)
-    return bool(dt > SUCCESS_TRANS_TOL or dr > SUCCESS_ROT_TOL_DEG)
-
-
 def noise_redraws(part, estimator, views, draws: int, seed: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Entropy and top-1-wrong of ``estimator`` on ``draws`` fresh depth-noise draws of each of
@@ -186,23 +132,6 @@ def noise_redraws(part, estimator, views, draws: int, seed: int
                 H[i, r], W[i, r] = label(estimator.estimate(vs.redraw_noise(v, rng).obs), v)
             Hc[i], Wc[i] = label(estimator.estimate(clean.render(v.T_cam_obj, v.T_cam_table).obs), v)
     return H, W, Hc, Wc
-
-
-def bootstrap_auroc(score: np.ndarray, label: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """Percentile 95% interval of ``auroc(score[label], score[~label])`` over views resampled with
-    replacement (resamples with an empty class are skipped); NaN when a class is empty."""
-    score, label = np.asarray(score, float), np.asarray(label, bool)
-    if label.all() or not label.any():
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    vals = []
-    for _ in range(n):
-        idx = rng.integers(0, len(score), len(score))
-        s, y = score[idx], label[idx]
-        if y.any() and not y.all():
-            vals.append(auroc(s[y], s[~y]))
-    lo, hi = np.percentile(vals, [2.5, 97.5])
-    return float(lo), float(hi)
 
 
 def redraw_rates(Hr: np.ndarray, Wr: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -340,7 +269,6 @@ def main(argv: list[str] | None = None) -> None:
         args.reuse = True
     objects = list(args.objects or LIBRARY)
     if args.objects is None:
-        from .estimator import write_bracket
 
         tmp = pathlib.Path(tempfile.mkdtemp())
         objects += [str(write_bracket(tmp / "l_bracket_mm.stl")), str(write_hex_bar(tmp / "hex_bar_mm.stl"))]

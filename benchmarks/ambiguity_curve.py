@@ -25,8 +25,8 @@ import time
 
 import numpy as np
 
-from .ambiguity import LIBRARY, auroc, bootstrap_auroc, top1_wrong
-from .common import RESULTS_DIR, provenance, write_table
+from .common import LIBRARY, RESULTS_DIR, provenance, write_table
+from .metrics import auroc, bootstrap_auroc, top1_wrong
 
 
 def main(argv: list[str] | None = None) -> None:

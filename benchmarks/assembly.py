@@ -27,7 +27,8 @@ import time
 from collections import Counter
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
-                     wilson_interval, write_table)
+                     write_table)
+from .metrics import wilson_interval
 
 DEFAULT_METHODS = "fixed_view+world_camera,fixed_view+pose_servo,random_nbv+pose_servo,activepose"
 LABELS = {"fixed_view+world_camera": "Fixed-View + World-Camera", "fixed_view+pose_servo": "Fixed-View + Pose-Servo",

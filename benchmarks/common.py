@@ -18,6 +18,10 @@ import numpy as np
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent / "results"
 
 
+#: The library parts, in the order the benchmarks derive their per-part seeds from.
+LIBRARY = ("flange", "keyed_shaft", "bolt_plate", "peg")
+
+
 def time_calls(fn: Callable[[], object], n: int, warmup: int = 2) -> np.ndarray:
     """Wall-clock seconds of ``n`` calls of ``fn`` after ``warmup`` untimed calls."""
     for _ in range(warmup):
@@ -96,17 +100,6 @@ def _fmt(v: object) -> str:
 
 
 # ----------------------------------------------------------------------------- trial runner
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def load_done(path: pathlib.Path) -> dict[str, dict]:

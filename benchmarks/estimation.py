@@ -43,7 +43,8 @@ from activepose_envs.cache import cache_dir
 from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
-                     wilson_interval, write_table)
+                     write_table)
+from .metrics import sign_test, wilson_interval
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
@@ -126,8 +127,7 @@ def resolve_objects(spec: str) -> list[str]:
     out = []
     for o in [s.strip() for s in spec.split(",") if s.strip()]:
         if o in ("unseen", "unseen_hex"):
-            from .ambiguity import write_hex_bar
-            from .estimator import write_bracket
+            from .unseen_parts import write_bracket, write_hex_bar
 
             path = UNSEEN_DIR / ("l_bracket_mm.stl" if o == "unseen" else "hex_bar_mm.stl")
             if not path.is_file():
@@ -405,8 +405,6 @@ def _oracle_by(records: list[dict]) -> dict:
 def sign_tests(by: dict, placement: str, objs: list[str], ours: str, others: list[str]) -> list[list]:
     """Paired sign tests of ``ours`` against each method on one placement: trials only ours
     solves, only the other solves, and the two-sided binomial p-value."""
-    from scipy.stats import binomtest
-
     rows = []
     for m in others:
         pairs = [(by[(ours, placement, o)][sd]["success"], by[(m, placement, o)][sd]["success"])
@@ -415,7 +413,7 @@ def sign_tests(by: dict, placement: str, objs: list[str], ours: str, others: lis
             continue
         win = sum(a and not b for a, b in pairs)
         loss = sum(b and not a for a, b in pairs)
-        p = binomtest(win, win + loss, 0.5).pvalue if win + loss else 1.0
+        p = sign_test(win, loss)
         rows.append([LABELS.get(m, m), placement, len(pairs), win, loss, f"{p:.3g}"])
     return rows
 

@@ -30,31 +30,18 @@ from typing import Any
 
 import activepose_envs  # noqa: F401  (GL backend)
 import numpy as np
-import trimesh
 from PIL import Image, ImageDraw
 
 from activepose_envs.depth_noise import D435NoiseConfig
-from activepose_envs.geometry import make_pose, pose_error, symmetric_pose_error
+from activepose_envs.geometry import pose_error, symmetric_pose_error
 from activepose_envs.objects import library_names, resolve_object
-from activepose_envs.perception import EstimatorConfig, RenderCompareEstimator, ViewSampler, auroc
+from activepose_envs.perception import EstimatorConfig, RenderCompareEstimator, ViewSampler
 
 from .common import RESULTS_DIR, provenance, write_table
+from .metrics import auroc
+from .unseen_parts import write_bracket
 
 STAGES = ("prepare", "screen", "icp", "score", "sweep", "refine", "rescore", "cluster")
-
-
-def write_bracket(path: pathlib.Path) -> pathlib.Path:
-    """An L-bracket with unequal legs and one hole (no symmetry), as an STL in millimetres."""
-    base = trimesh.creation.box([60.0, 30.0, 6.0], transform=make_pose(translation=[0.0, 0.0, -12.0]))
-    wall = trimesh.creation.box([6.0, 30.0, 30.0], transform=make_pose(translation=[-27.0, 0.0, 0.0]))
-    hole = trimesh.creation.cylinder(radius=4.0, height=20.0, sections=32,
-                                     transform=make_pose(translation=[12.0, 0.0, -12.0]))
-    mesh = trimesh.boolean.difference([trimesh.boolean.union([base, wall], engine="manifold"), hole],
-                                      engine="manifold")
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(path)
-    return path
 
 
 def _viridis(x: float) -> tuple[int, int, int]:

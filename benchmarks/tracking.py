@@ -38,7 +38,8 @@ from collections import defaultdict
 import numpy as np
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
-                     wilson_interval, write_table)
+                     write_table)
+from .metrics import wilson_interval
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS as SCENARIO_IDS
 METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "expert": "Expert (privileged)",

@@ -146,7 +146,7 @@ def flange_geometry(tmp_path_factory):
 def test_geometry_stage_reads_the_view_state(flange_geometry):
     """The geometry stage is fitted by default, and on views it was not trained on its perception
     recovers what the renderer knows: the camera's elevation and whether the notch shows."""
-    from benchmarks.ambiguity import auroc
+    from benchmarks.metrics import auroc
 
     part, est, model, crops, states = flange_geometry
     assert model.state is not None and model.state_weight > 0, model.info
@@ -195,7 +195,8 @@ def test_benchmark_noise_ceiling_columns():
     """benchmarks.ambiguity's sensor-noise columns: redraws identical to the first draw mean no label
     flips and a perfect ceiling; redraws that flip half the labels halve the agreement; the
     bootstrap interval brackets the AUROC."""
-    from benchmarks.ambiguity import auroc, bootstrap_auroc, noise_columns
+    from benchmarks.ambiguity import noise_columns
+    from benchmarks.metrics import auroc, bootstrap_auroc
 
     rng = np.random.default_rng(0)
     H0 = np.r_[rng.uniform(0.0, 0.1, 20), rng.uniform(0.3, 0.6, 20)]

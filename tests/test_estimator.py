@@ -217,7 +217,7 @@ def test_works_on_224x224_renders_with_scaled_intrinsics(flange, flange_estimato
 def test_any_cad_mesh_without_tuning(tmp_path):
     """An unequal-leg L-bracket with one hole (the benchmark's unseen part), from an STL in mm."""
     from activepose_envs.objects import load_cad
-    from benchmarks.estimator import write_bracket
+    from benchmarks.unseen_parts import write_bracket
 
     path = write_bracket(tmp_path / "bracket_mm.stl")
     mesh = trimesh.load(path, force="mesh")  # the raw mesh, in metres and centred by hand

@@ -95,3 +95,14 @@ def test_the_graph_sees_the_project():
     assert g.has_edge("activepose_envs.envs.estimation", "activepose_envs.placement")
     assert g.has_edge("policies.assessors.embedded", "policies.assessors.embedded_fit")
     assert g.number_of_nodes() > 100
+
+
+def test_benchmark_scripts_share_helpers_not_each_other():
+    """A benchmark script (a module with ``main``) is run, never imported by another one: what
+    several need (metrics, the trial runner, the unseen parts) lives in shared modules."""
+    g = _graph()
+    mods = _modules()
+    scripts = {m for m in g if m.startswith("benchmarks.")
+               and any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in ast.parse(mods[m].read_text()).body)}
+    wrong = [(a, b) for a, b in g.edges if a.startswith("benchmarks.") and b in scripts]
+    assert scripts and not wrong, "benchmark scripts imported by others: " + ", ".join(f"{a} -> {b}" for a, b in wrong)

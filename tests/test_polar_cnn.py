@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from benchmarks.ambiguity import auroc
+from benchmarks.metrics import auroc
 from policies.assessors.embedded import EmbeddedAssessor, EmbeddedConfig, fit_from_crops
 from policies.assessors.polar_cnn import PolarCNNConfig, train_polar_cnn
 

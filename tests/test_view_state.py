@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from benchmarks.ambiguity import auroc
+from benchmarks.metrics import auroc
 from policies.assessors.logistic import _balanced_weights, _fit_logreg
 from policies.assessors.view_state import (STATE_COLUMNS, ViewStateModel, empty_states, fit_view_state,
                                            state_targets)

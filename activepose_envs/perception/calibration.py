@@ -42,13 +42,13 @@ def auroc(positive: Sequence[float], negative: Sequence[float]) -> float:
 
     The Mann-Whitney statistic; NaN when either group is empty.
     """
-    p = np.asarray(positive, dtype=float)
-    n = np.asarray(negative, dtype=float)
+    from scipy.stats import mannwhitneyu
+
+    p = np.asarray(positive, dtype=float).ravel()
+    n = np.asarray(negative, dtype=float).ravel()
     if len(p) == 0 or len(n) == 0:
         return float("nan")
-    gt = (p[:, None] > n[None, :]).sum()
-    eq = (p[:, None] == n[None, :]).sum()
-    return float((gt + 0.5 * eq) / (len(p) * len(n)))
+    return float(mannwhitneyu(p, n, method="asymptotic").statistic / (len(p) * len(n)))
 
 
 @dataclass
