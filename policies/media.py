@@ -69,7 +69,8 @@ _configured: str | None = None
 
 
 def _torchcodec_dir() -> pathlib.Path | None:
-    spec = importlib.util.find_spec("torchcodec") if "torchcodec" not in sys.modules else None
+    # the path finder alone: this module's own blocker (configure_video_backend) is not asked
+    spec = importlib.machinery.PathFinder.find_spec("torchcodec") if "torchcodec" not in sys.modules else None
     if spec is None or not spec.submodule_search_locations:
         return None
     return pathlib.Path(next(iter(spec.submodule_search_locations)))
@@ -138,14 +139,20 @@ def torchcodec_status(refresh: bool = False) -> TorchcodecStatus:
         _status = TorchcodecStatus(False, True, True, f"{tried} not found", versions)
         return _status
     sink = io.StringIO()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
-        warnings.simplefilter("ignore")
-        try:
-            importlib.import_module("torchcodec")
-        except Exception as e:  # noqa: BLE001  (torchcodec raises RuntimeError, OSError or ImportError)
-            _purge_torchcodec_modules()
-            _status = _describe_failure(e, versions)
-            return _status
+    blockers = [f for f in sys.meta_path if isinstance(f, _TorchcodecUnavailable)]
+    for f in blockers:  # a real import, past this module's own blocker (restored below)
+        sys.meta_path.remove(f)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+            warnings.simplefilter("ignore")
+            try:
+                importlib.import_module("torchcodec")
+            except Exception as e:  # noqa: BLE001  (torchcodec raises RuntimeError, OSError or ImportError)
+                _purge_torchcodec_modules()
+                _status = _describe_failure(e, versions)
+                return _status
+    finally:
+        sys.meta_path[:0] = blockers
     _status = TorchcodecStatus(True, ffmpeg_versions=versions)
     return _status
 

@@ -5,7 +5,6 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import activepose_envs
 from activepose_envs.candidates import CandidateGenerator
@@ -23,10 +22,6 @@ def env():
 def test_registered_ids():
     assert "ActivePose/Estimation-v0" in gym.registry
     assert set(activepose_envs.ENV_IDS) <= set(gym.registry)
-
-
-def test_check_env(env):
-    check_env(env.unwrapped, skip_render_check=False)
 
 
 def test_observation_contents(env):

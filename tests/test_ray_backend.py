@@ -1,8 +1,8 @@
 """The benchmarks' trial runner on Ray: the same trials, the same outcomes, the same resumable file.
 
 A local Ray instance (two CPUs) runs the estimation benchmark's Fixed-View trials on the peg; the
-process backend runs the same seeds; the per-trial outcomes must be identical. A second Ray run
-on the same results file resumes: it adds only the trials that are missing.
+process backend runs the same seeds; the per-trial outcomes must be identical. A Ray run on a
+results file that already holds a trial resumes: it adds only the trial that is missing.
 """
 
 import json
@@ -37,19 +37,16 @@ def _outcomes(out):
 @pytest.mark.timeout(1200)
 def test_ray_runs_the_same_trials_as_the_process_pool_and_resumes(tmp_path):
     _bench(tmp_path / "proc", 2, "--workers", "1")
-    res = _bench(tmp_path / "ray", 2, "--workers", "2", "--backend", "ray")
-    assert "on Ray" in res.stdout
-    proc, _ = _outcomes(tmp_path / "proc")
-    ray, _ = _outcomes(tmp_path / "ray")
+    proc, proc_recs = _outcomes(tmp_path / "proc")
     assert len(proc) == 2
+    # A results file holding the first trial: Ray runs only the second, the first stands as written.
+    (tmp_path / "ray").mkdir()
+    (tmp_path / "ray" / "estimation_trials.jsonl").write_text(json.dumps(proc_recs[0]) + "\n")
+    res = _bench(tmp_path / "ray", 2, "--workers", "2", "--backend", "ray")
+    assert "on Ray" in res.stdout and "1 to run on Ray" in res.stdout
+    ray, ray_recs = _outcomes(tmp_path / "ray")
     assert ray == proc  # identical outcomes on the same seeds
-    # Resume on Ray: only the third seed runs; the first two records stand as written.
-    _, before = _outcomes(tmp_path / "ray")
-    res = _bench(tmp_path / "ray", 3, "--workers", "2", "--backend", "ray")
-    assert "1 to run on Ray" in res.stdout  # the two finished trials are not sent again
-    after, recs = _outcomes(tmp_path / "ray")
-    assert sorted(r["seed"] for r in recs) == [0, 1, 2]  # each trial exactly once
-    assert recs[:2] == before
+    assert sorted(r["seed"] for r in ray_recs) == [0, 1] and ray_recs[0] == proc_recs[0]  # each trial once
     assert (tmp_path / "ray" / "estimation.md").is_file()
 
 

@@ -1,11 +1,9 @@
 """ActivePose/Track*-v0: API conformance, pose-loss rules, the occluder, the baselines."""
 
-import pickle
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import activepose_envs  # noqa: F401
 from activepose_envs.envs.tracking import TRACKING_IDS, TrackingConfig
@@ -16,10 +14,10 @@ SHORT = TrackingConfig(n_steps=30)
 
 
 @pytest.mark.parametrize("env_id", sorted(TRACKING_IDS))
-def test_check_env_and_spaces(env_id):
+def test_pixels_and_the_tracked_pose_in_the_first_observation(env_id):
+    """(check_env, determinism and pickling of every id: tests/test_envs.py)"""
     env = gym.make(env_id, obs_type="pixels_state", config=SHORT)
     try:
-        check_env(env.unwrapped, skip_render_check=True)
         obs, info = env.reset(seed=0)
         assert env.observation_space.contains(obs)
         assert obs["pixels"]["wrist"].shape == (224, 224, 3)
@@ -144,14 +142,6 @@ def test_step_before_reset_and_bad_kwargs():
     e = gym.make("ActivePose/TrackLinear-v0").unwrapped
     with pytest.raises(RuntimeError, match="reset"):
         e.step(np.r_[0.3, 0, 0.4, 1, 0, 0, 0, 1, 0.0])
-
-
-def test_pickle_rebuilds_the_env():
-    env = gym.make("ActivePose/TrackCircular-v0", config=SHORT)
-    clone = pickle.loads(pickle.dumps(env.unwrapped))
-    a, _ = env.reset(seed=5)
-    b, _ = clone.reset(seed=5)
-    np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
 
 
 def test_world_camera_baseline_keeps_the_arm_still():
