@@ -4,6 +4,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export HF_HUB_OFFLINE ?= 1
 export WANDB_MODE ?= disabled
+# test files run in this many processes (pytest-xdist; 1 = in this process)
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test bench lock clean
 
@@ -19,7 +21,7 @@ demo: setup
 
 test: setup
 	$(PY) -m activepose_envs.assets
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(PY) -m benchmarks.sim_speed
