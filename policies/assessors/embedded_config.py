@@ -50,7 +50,7 @@ class EmbeddedConfig:
             visibility, feature pixels, elevation, standoff, size) from the image features, and
             a logistic model on the predicted state and its pairwise products judges ambiguity;
             its logit is stacked with the hand-feature model's on out-of-fold decisions.  Off:
-            the hand-feature model alone (the model of sessions before 2026-12-18).
+            the hand-feature model alone.
         state_l2: L2 strengths (on standardised features / predicted state) of the geometry
             stage's perception and judgement models (picked on validation views, seed 7000 + i,
             not on the benchmark's held-out views; the AUROCs are flat within 0.3-3 / 3-30).

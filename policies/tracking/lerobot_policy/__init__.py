@@ -20,7 +20,7 @@ tracker see exactly the same thing:
   frame's own origin and the current flange rotation are kept absolutely (position centred on
   ``workspace_center``, R6D), so that the model still knows where in the arm's reach it is.
   The policy is thus invariant to where on the table the part is carried -- a base-frame
-  model has to see every region of the workspace in the demonstrations (session 3: 0 % on
+  model has to see every region of the workspace in the demonstrations (measured: 0 % on
   the parts it was not shown).
 * **Execution as in Alg. 2**: ``select_action`` (and so ``lerobot-eval``) executes the *last*
   ``executed_tail`` (``k_h``) poses of the ``K`` predicted ones, time-parameterised from the
@@ -33,7 +33,7 @@ And one addition to training: an exponential moving average of the weights (``us
 default, diffusers' ``EMAModel`` with Diffusion Policy's warm-up), updated by ``lerobot-train``'s
 ``policy.update()`` hook after each optimiser step and saved as the checkpoint's weights.
 LeRobot's diffusion policy keeps no such average, and its checkpoints taken mid-cosine differ
-widely in closed loop (session 6: 16 / 0 / 15 of 40 quick trials at 3k / 6k / 9k steps).
+widely in closed loop (16 / 0 / 15 of 40 quick trials at 3k / 6k / 9k steps).
 """
 
 from .configuration_activepose_diffusion import ActivePoseDiffusionConfig
