@@ -210,17 +210,18 @@ class EstimationEnv(gym.Env):
         if self.noise:
             depth = apply_d435_noise(depth, self.intrinsics.fx, self._noise_rng, self.noise_config)
         mask = mask_from_segmentation(f.segmentation, self.workcell.ids.object_geoms).astype(np.uint8)
-        obs = {
-            "rgb": f.rgb,
-            "depth": depth.astype(np.float32),
-            "mask": mask,
+        obs = {"rgb": f.rgb, "depth": depth.astype(np.float32), "mask": mask, **self._camera_state()}
+        self._obs = obs
+        return obs
+
+    def _camera_state(self) -> dict[str, NDArray]:
+        """The observation's keys besides the images: intrinsics, camera pose, arm joints, budget left."""
+        return {
             "intrinsics": self.intrinsics.K,
             "camera_pose": self.T_base_cam(),
             "joint_pos": self.data.qpos[self.workcell.ids.sensing_qpos].copy(),
             "nbv_remaining": np.array(self.nbv_budget - self._nbv_count, dtype=np.int64),
         }
-        self._obs = obs
-        return obs
 
     def _info(self) -> dict[str, Any]:
         return {

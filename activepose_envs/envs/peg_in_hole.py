@@ -389,9 +389,7 @@ class PegInHoleEnv(EstimationEnv):
             return self._observe()
         H, W = self.height, self.width
         return {"rgb": np.zeros((H, W, 3), np.uint8), "depth": np.zeros((H, W), np.float32),
-                "mask": np.zeros((H, W), np.uint8), "intrinsics": self.intrinsics.K, "camera_pose": self.T_base_cam(),
-                "joint_pos": self.data.qpos[self.ids.sensing_qpos].copy(),
-                "nbv_remaining": np.array(self.nbv_budget - self._nbv_count, dtype=np.int64)}
+                "mask": np.zeros((H, W), np.uint8), **self._camera_state()}
 
     def _track_both(self) -> tuple[TrackResult, TrackResult]:
         T_wc = self.T_world_tracker_cam()
