@@ -45,8 +45,8 @@ from numpy.typing import NDArray
 
 from ..geometry import vec9_to_pose
 from .recorder import file_batcher_config
-from .scene import (CAMERA_COLOR, ESTIMATE_COLOR, INVALID_COLOR, SceneConfig, SceneLogger, camera_path, image_path,
-                    pose_transform)
+from .scene import (CAMERA_COLOR, ESTIMATE_COLOR, INVALID_COLOR, SceneConfig, SceneLogger, camera_path,
+                    grow_trajectory, image_path, pose_transform)
 
 STATE_KEY = "observation.state"
 ENV_KEY = "observation.environment_state"
@@ -178,10 +178,7 @@ def replay_episode(root: str | os.PathLike, episode: int, path: str | os.PathLik
     traj: dict[str, list[NDArray]] = {"camera": [], "estimate": [], "target": []}
 
     def grow(name: str, p: NDArray, color) -> None:
-        traj[name].append(np.asarray(p, dtype=float).copy())
-        pts = np.array(traj[name])
-        rec.log(f"{REPLAY_TRAJECTORIES}/{name}", rr.LineStrips3D([pts], colors=[color], radii=0.0015)
-                if len(pts) >= 2 else rr.Points3D(pts, colors=[color], radii=0.003))
+        grow_trajectory(rec, f"{REPLAY_TRAJECTORIES}/{name}", traj[name], p, color)
 
     task = ""
     valid_before: bool | None = None

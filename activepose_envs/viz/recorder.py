@@ -94,6 +94,7 @@ from .scene import (
     SceneConfig,
     SceneLogger,
     camera_path,
+    grow_trajectory,
     image_path,
     mujoco_camera_pose,
     pose_transform,
@@ -295,9 +296,16 @@ class _EpisodeLogger:
     """Logs the env-specific part of each reset/step; one subclass per env family."""
 
     kind = ""
+    #: entity path under which :meth:`_grow` logs this family's trajectories
+    trajectories_root = ""
 
     def __init__(self, rec: "RerunRecorder"):
         self.r = rec
+        self.traj: dict[str, list[NDArray]] = {}
+
+    def _grow(self, name: str, p: NDArray, color: tuple[int, int, int, int]) -> None:
+        """Append ``p`` to trajectory ``name`` and log it (:func:`~.scene.grow_trajectory`)."""
+        grow_trajectory(self.r.rec, f"{self.trajectories_root}/{name}", self.traj.setdefault(name, []), p, color)
 
     def on_reset(self, ev: StepEvent) -> None:
         raise NotImplementedError
@@ -459,22 +467,14 @@ class _TrackingLogger(_EpisodeLogger):
     """``ActivePose/Track*-v0``: trajectories, tracker estimate and validity, events."""
 
     kind = "tracking"
+    trajectories_root = TRK_TRAJECTORIES
 
     def __init__(self, rec: "RerunRecorder"):
         super().__init__(rec)
-        self.traj: dict[str, list[NDArray]] = {}
         self._valid = True
 
     def metric(self, name: str, value: float) -> None:
         self.r.rec.log(f"{TRK_METRICS}/{name}", rr.Scalars(float(value)))
-
-    def _grow(self, name: str, p: NDArray, color: tuple[int, int, int, int]) -> None:
-        pts = self.traj.setdefault(name, [])
-        pts.append(np.asarray(p, dtype=float).copy())
-        if len(pts) >= 2:
-            self.r.rec.log(f"{TRK_TRAJECTORIES}/{name}", rr.LineStrips3D([np.array(pts)], colors=[color], radii=0.0015))
-        else:
-            self.r.rec.log(f"{TRK_TRAJECTORIES}/{name}", rr.Points3D(np.array(pts), colors=[color], radii=0.003))
 
     def _common(self, ev: StepEvent) -> None:
         r, obs, info = self.r, ev.obs, ev.info
@@ -543,10 +543,10 @@ class _AssemblyLogger(_EstimationLogger):
     and TCP targets, contact force and seat metrics."""
 
     kind = "assembly"
+    trajectories_root = ASM_TRAJECTORIES
 
     def __init__(self, rec: "RerunRecorder"):
         super().__init__(rec)
-        self.traj: dict[str, list[NDArray]] = {}
         self._valid = True
 
     def asm_metric(self, name: str, value: Any) -> None:
@@ -577,13 +577,6 @@ class _AssemblyLogger(_EstimationLogger):
         else:
             self._insert_step(ev)
         self._insert_common(ev)
-
-    def _grow(self, name: str, p: NDArray, color: tuple[int, int, int, int]) -> None:
-        pts = self.traj.setdefault(name, [])
-        pts.append(np.asarray(p, dtype=float).copy())
-        arch = rr.LineStrips3D([np.array(pts)], colors=[color], radii=0.0015) if len(pts) >= 2 else \
-            rr.Points3D(np.array(pts), colors=[color], radii=0.003)
-        self.r.rec.log(f"{ASM_TRAJECTORIES}/{name}", arch)
 
     def _handover(self, ev: StepEvent) -> None:
         r, info = self.r, ev.info

@@ -89,6 +89,16 @@ def image_path(name: str) -> str:
 
 
 # ----------------------------------------------------------------------------- geometry
+def grow_trajectory(rec: rr.RecordingStream, path: str, points: list[NDArray], p: NDArray,
+                    color: Sequence[int]) -> None:
+    """Append ``p`` to ``points`` (a trajectory's positions so far) and log them at ``path``:
+    a line strip, or a point until there are two."""
+    points.append(np.asarray(p, dtype=float).copy())
+    pts = np.array(points)
+    rec.log(path, rr.LineStrips3D([pts], colors=[color], radii=0.0015) if len(pts) >= 2
+            else rr.Points3D(pts, colors=[color], radii=0.003))
+
+
 def simplify_mesh(vertices: NDArray, faces: NDArray, cell: float) -> tuple[NDArray, NDArray]:
     """Vertex clustering: merge the vertices in each ``cell``-sized voxel, drop collapsed faces."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -352,6 +362,6 @@ def render_camera(renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: 
 
 __all__ = [
     "SceneConfig", "SceneLogger", "BodyMesh", "body_mesh", "body_path", "camera_path", "image_path",
-    "entity_path", "simplify_mesh", "vertex_normals", "mujoco_camera_pose", "pose_transform", "render_camera",
+    "entity_path", "grow_trajectory", "simplify_mesh", "vertex_normals", "mujoco_camera_pose", "pose_transform", "render_camera",
     "depth_to_mm", "is_fixed_body", "TRUE_COLOR", "ESTIMATE_COLOR", "INVALID_COLOR", "CAMERA_COLOR", "MASK_CLASSES",
 ]
