@@ -212,11 +212,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"progress: {msg}", file=sys.stderr, flush=True)
     from activepose_envs.progress import progress_bar
 
-    def _done(sc: str) -> int:
-        return progress.get(f"{args.object}/{sc}", progress.get(sc, {}) if args.object == "flange" else {}).get("saved", 0)
-
-    bar = progress_bar(sum(max(0, args.episodes - _done(sc)) for sc in scenarios), f"recording {args.object}",
-                       unit="episode")
+    for sc in scenarios:
+        if f"{args.object}/{sc}" not in progress and args.object == "flange" and sc in progress:
+            progress[f"{args.object}/{sc}"] = progress.pop(sc)  # progress files before multi-part datasets: flange only
+    bar = progress_bar(sum(max(0, args.episodes - progress.get(f"{args.object}/{sc}", {}).get("saved", 0))
+                           for sc in scenarios), f"recording {args.object}", unit="episode")
 
     def say(msg: str) -> None:
         bar.clear()
@@ -228,8 +228,6 @@ def main(argv: list[str] | None = None) -> int:
             env = gym.make(SCENARIO_IDS[sc], object=args.object,
                            obs_type="pixels_state" if recorder.with_images else "state")
             key = f"{args.object}/{sc}"
-            if key not in progress and args.object == "flange" and sc in progress:
-                progress[key] = progress.pop(sc)  # progress files before multi-part datasets: flange only
             done = progress.get(key, {"saved": 0, "next_seed": args.seed * 1000})
             tries = 0
             while done["saved"] < args.episodes and tries < args.max_tries:
