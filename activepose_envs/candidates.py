@@ -7,6 +7,14 @@ views), at a standoff in ``standoff_range``, with the optical axis through the o
 the image roll closest to the current camera. Directions below ``min_elevation_deg`` above
 the table are rejected before IK. Each pose is checked with :class:`CameraIK`; G keeps the
 feasible ones and samples more, up to ``max_samples``, until ``M`` survive.
+
+``CandidateConfig(sampling="hemisphere")`` (the default agent's) draws the directions over the
+whole hemisphere above ``min_elevation_deg`` instead, evenly spread: a feature that faces the
+table sideways (a flange lying on its face shows its notch only in the rim wall) is seen only
+from low side views, which the 50-degree cone around a high first view does not reach. Measured
+on the estimation benchmark's 120 high-entropy configurations (docs/experiments/estimation.md),
+a view that resolves the part is among the first view's candidates in 84.2 % of them with the
+cone and 94.2 % with the hemisphere.
 """
 
 from __future__ import annotations
@@ -32,6 +40,22 @@ class CandidateConfig:
     min_elevation_deg: float = 20.0  # above the table plane, seen from the object
     max_samples: int = 48
     batch: int = 16
+    #: "cone": the paper's local cone around the current viewing direction; "hemisphere": the
+    #: whole hemisphere above ``min_elevation_deg`` (up to ``max_elevation_deg``), spread evenly
+    #: with a random azimuth offset, so low side views of a feature near the table are among the
+    #: candidates; "mixed": half of each batch from each.
+    sampling: str = "cone"
+    max_elevation_deg: float = 85.0
+
+    def __post_init__(self) -> None:
+        if self.sampling not in SAMPLINGS:
+            raise ValueError(f"CandidateConfig.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
+        if not 0 <= self.min_elevation_deg < self.max_elevation_deg <= 90:
+            raise ValueError("CandidateConfig needs 0 <= min_elevation_deg < max_elevation_deg <= 90, got "
+                             f"{self.min_elevation_deg} and {self.max_elevation_deg}")
+
+
+SAMPLINGS = ("cone", "hemisphere", "mixed")
 
 
 @dataclass
@@ -76,6 +100,46 @@ class CandidateGenerator:
 
     def sample_poses(self, T_base_cam: NDArray, p_base_obj: NDArray, n: int, rng: np.random.Generator) -> list[NDArray]:
         """``n`` geometric candidates (no IK), each a ``T_base_cam``; may return fewer (elevation)."""
+        cfg = self.config
+        if cfg.sampling == "hemisphere":
+            return self._sample_hemisphere(T_base_cam, p_base_obj, n, rng)
+        if cfg.sampling == "mixed":
+            k = n // 2
+            return (self._sample_cone(T_base_cam, p_base_obj, n - k, rng)
+                    + self._sample_hemisphere(T_base_cam, p_base_obj, k, rng))
+        return self._sample_cone(T_base_cam, p_base_obj, n, rng)
+
+    def _sample_hemisphere(self, T_base_cam: NDArray, p_base_obj: NDArray, n: int, rng: np.random.Generator
+                           ) -> list[NDArray]:
+        """``n`` directions spread evenly over the band of elevations (equal area: a Fibonacci
+        lattice in sin(elevation) and azimuth, rotated by a random azimuth and jittered), minus
+        those within ``min_angle_deg`` of the current view."""
+        cfg = self.config
+        p_obj = np.asarray(p_base_obj, dtype=float)
+        d0 = T_base_cam[:3, 3] - p_obj
+        d0 /= np.linalg.norm(d0)
+        up = self._up_base
+        helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+        e1 = np.cross(up, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(up, e1)
+        s_lo, s_hi = np.sin(np.radians(cfg.min_elevation_deg)), np.sin(np.radians(cfg.max_elevation_deg))
+        golden = np.pi * (3.0 - np.sqrt(5.0))
+        offset, u0 = rng.uniform(0, 2 * np.pi), rng.uniform()
+        cos_min = np.cos(np.radians(cfg.min_angle_deg))
+        out = []
+        for i in range(n):
+            s = s_lo + (s_hi - s_lo) * ((i + u0) % n) / n
+            c = np.sqrt(max(0.0, 1 - s * s))
+            phi = offset + i * golden + rng.uniform(-0.5, 0.5) * golden
+            d = s * up + c * (np.cos(phi) * e1 + np.sin(phi) * e2)
+            if np.dot(d, d0) > cos_min:
+                continue
+            r = rng.uniform(*cfg.standoff_range)
+            out.append(_roll_aligned_look_at(p_obj + r * d, p_obj, T_base_cam[:3, :3]))
+        return out
+
+    def _sample_cone(self, T_base_cam: NDArray, p_base_obj: NDArray, n: int, rng: np.random.Generator) -> list[NDArray]:
         cfg = self.config
         p_obj = np.asarray(p_base_obj, dtype=float)
         d0 = T_base_cam[:3, 3] - p_obj

@@ -49,7 +49,7 @@ from .metrics import sign_test, wilson_interval
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
 #: Table III: the default agent's changes, one at a time on top of the paper's Alg. 1
-CHANGE_ABLATIONS = ["activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop"]
+CHANGE_ABLATIONS = ["activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop", "activepose_cone"]
 ABLATIONS_EMBEDDED = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
                       "activepose_stopH", "activepose_cnn"]
 ABLATIONS_VLM = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
@@ -61,6 +61,7 @@ LABELS = {
     "activepose_memory": "Alg. 1 + episode posterior (memory) only",
     "activepose_posterior_nbv": "Alg. 1 + posterior NBV scoring only",
     "activepose_posterior_stop": "Alg. 1 + posterior stop only",
+    "activepose_cone": "ours with the paper's cone G (no hemisphere)",
     "activepose_lam0.3": "ActivePose lambda=0.3", "activepose_lam0.9": "ActivePose lambda=0.9",
     "activepose_ex_canonical": "ActivePose, embedded on 2+2 canonical exemplars",
     "activepose_ex_random": "ActivePose, embedded on 2+2 random exemplars",
@@ -221,7 +222,8 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: Methods changed since :data:`RESULTS_VERSION`: their trials need this version (the others'
 #: stand). 7: the posterior agent checks the joint path of a candidate in its own model (the env
 #: executes that path and stops where the arm is blocked) and reports every move as unresolved.
-METHOD_VERSIONS: dict[str, int] = {"activepose": 7, "activepose_posterior_nbv": 7}
+#: 8: the default agent's G samples the whole hemisphere (``candidate_sampling="hemisphere"``).
+METHOD_VERSIONS: dict[str, int] = {"activepose": 8, "activepose_posterior_nbv": 7, "activepose_cone": 8}
 
 
 def version_of(method: str) -> int:

@@ -115,6 +115,42 @@ def test_candidates_are_feasible_local_views(box_workcell, ik):
         assert view_angle_deg(T_cur, c.T_base_cam) > 1.0
 
 
+def test_hemisphere_candidates_cover_low_side_views_the_cone_misses(box_workcell, ik):
+    """sampling="hemisphere": every candidate is feasible, looks at the object from above the
+    table's min elevation, and they spread round the object, low side views included."""
+    wc = box_workcell
+    data = wc.make_data()
+    T_base_world = invert(wc.T_world_base("sensing"))
+    p_w = data.xpos[wc.ids.object_body].copy()
+    start = ik.solve(T_base_world @ look_at(p_w + np.array([-0.1, 0.05, 0.33]), p_w), data.qpos)
+    assert start.feasible
+    q = data.qpos.copy()
+    q[wc.ids.sensing_qpos] = start.q
+    T_cur = ik.camera_pose(q)
+    p_b = (T_base_world @ np.r_[p_w, 1])[:3]
+    up = T_base_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    cone = CandidateGenerator(ik, CandidateConfig()).generate(T_cur, p_b, q, np.random.default_rng(3))
+    cfg = CandidateConfig(sampling="hemisphere")
+    hemi = CandidateGenerator(ik, cfg).generate(T_cur, p_b, q, np.random.default_rng(3))
+    assert len(hemi.candidates) == cfg.M
+
+    def elevations(cs):
+        d = np.array([c.T_base_cam[:3, 3] - p_b for c in cs.candidates])
+        return np.degrees(np.arcsin(d @ up / np.linalg.norm(d, axis=1)))
+
+    el = elevations(hemi)
+    assert np.all(el >= cfg.min_elevation_deg - 1e-6)
+    assert el.min() < 35.0 < el.max()  # low side views and high ones
+    d_cur = (T_cur[:3, 3] - p_b) / np.linalg.norm(T_cur[:3, 3] - p_b)
+    ang = [np.degrees(np.arccos(np.clip(d_cur @ (c.T_base_cam[:3, 3] - p_b) / np.linalg.norm(c.T_base_cam[:3, 3] - p_b),
+                                        -1, 1))) for c in hemi.candidates]
+    assert max(ang) > CandidateConfig().cone_deg  # beyond the paper's cone
+    assert all(c.ik.feasible for c in hemi.candidates)
+    assert len(cone.candidates) > 0
+    with pytest.raises(ValueError, match="sampling"):
+        CandidateConfig(sampling="sphere")
+
+
 def test_trajectory_following_reaches_goal_without_contact(box_workcell, ik):
     wc = box_workcell
     data = wc.make_data()

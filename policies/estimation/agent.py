@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.camera import CameraIntrinsics
-from activepose_envs.candidates import CandidateConfig, CandidateGenerator
+from activepose_envs.candidates import SAMPLINGS, CandidateConfig, CandidateGenerator
 from activepose_envs.geometry import invert, matrix_to_quat_wxyz, pose_error, pose_to_vec9
 from activepose_envs.kinematics import CameraIK, IKConfig
 from activepose_envs.objects import Part, resolve_object
@@ -107,7 +107,10 @@ class ActivePoseConfig:
     cast in the agent's model, counts as unseen; 1: no check), ``check_path`` (a candidate whose
     straight joint path from the current configuration hits something in the agent's model
     counts as unseen: the env executes that path and stops where the arm is blocked),
-    ``posterior``: the posterior's settings.
+    ``posterior``: the posterior's settings. ``candidate_sampling``: where G draws its ``M``
+    candidates, ``"hemisphere"`` (default: the whole hemisphere above the table, so the low side
+    views that show a feature near the table are among them) or ``"cone"`` (the paper's 50-degree
+    cone around the current view; :meth:`paper`).
     """
 
     K: int = 48
@@ -133,7 +136,11 @@ class ActivePoseConfig:
     check_path: bool = True
     posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
-    candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M)
+    #: how G samples its M candidates when ``candidates`` is None: "hemisphere" (the whole reachable
+    #: hemisphere above the table: low side views of a feature near the table are among them) or
+    #: "cone" (the paper's local cone around the current view); see :class:`CandidateConfig`
+    candidate_sampling: str = "hemisphere"
+    candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M, sampling=candidate_sampling)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.tau <= 1.0:
@@ -148,6 +155,8 @@ class ActivePoseConfig:
             raise ValueError(f"nbv_hypotheses must be >= 1, got {self.nbv_hypotheses}")
         if not 0.0 <= self.max_occluded <= 1.0:
             raise ValueError(f"max_occluded must be in [0, 1], got {self.max_occluded}")
+        if self.candidate_sampling not in SAMPLINGS:
+            raise ValueError(f"candidate_sampling must be one of {SAMPLINGS}, got {self.candidate_sampling!r}")
         if not 0.0 <= self.stop_posterior_entropy <= 1.0:
             raise ValueError(f"stop_posterior_entropy must be in [0, 1], got {self.stop_posterior_entropy}")
 
@@ -158,7 +167,7 @@ class ActivePoseConfig:
         imagined view's own entropy and ``p_amb``, stop on ``p_amb < tau``, no lost-view or
         occlusion handling. ``overrides`` set other fields (e.g. ``lam``)."""
         base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
-                    check_path=False)
+                    check_path=False, candidate_sampling="cone")
         base.update(overrides)
         return cls(**base)
 
@@ -276,7 +285,8 @@ class NBVAgent:
         self._data = self.workcell.make_data()
         mujoco.mj_resetDataKeyframe(self.workcell.model, self._data, self.workcell.ids.key_home)
         self.ik = CameraIK(self.workcell, ik_config or IKConfig())
-        self.generator = CandidateGenerator(self.ik, config.candidates or CandidateConfig(M=config.M))
+        self.generator = CandidateGenerator(self.ik, config.candidates
+                                            or CandidateConfig(M=config.M, sampling=config.candidate_sampling))
         self.T_world_base = self.workcell.T_world_base("sensing")
         self.T_base_world = invert(self.T_world_base)
         self._centre = np.r_[self.part.mesh.bounds.mean(axis=0), 1.0]

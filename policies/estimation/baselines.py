@@ -110,11 +110,12 @@ ACTIVEPOSE_VARIANTS: dict[str, Any] = {
     "activepose": lambda c: c or ActivePoseConfig(),
     "activepose_paper": lambda c: ActivePoseConfig.paper() if c is None else dataclasses.replace(
         c, memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
-        check_path=False),
+        check_path=False, candidate_sampling="cone"),
     "activepose_memory": lambda c: ActivePoseConfig.paper(memory=True),
     "activepose_posterior_nbv": lambda c: ActivePoseConfig.paper(posterior_nbv=True, lost_view_deg=15.0,
                                                                  max_occluded=0.5, check_path=True),
     "activepose_posterior_stop": lambda c: ActivePoseConfig.paper(posterior_stop=True),
+    "activepose_cone": lambda c: dataclasses.replace(c or ActivePoseConfig(), candidate_sampling="cone"),
     "activepose_stopH": lambda c: dataclasses.replace(c or ActivePoseConfig.paper(), stop_entropy=0.15),
 }
 
