@@ -276,9 +276,10 @@ class PegInHolePolicy:
 
 def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: int = 0, steps: int | None = None,
                         views: int = 3, image_size: tuple[int, int] | None = None, candidates: int | None = None,
-                        assessor=None, estimator=None):
+                        assessor=None, estimator=None, placement: str | None = None):
     """``(env, policy)`` for one of the supported env/policy pairs (raises ``ValueError``).
 
+    ``placement``: ``Estimation-v0``'s placement (default: the env's, ``high_entropy``).
     ``views``: the NBV budget L of ``Estimation-v0`` (the candidate tour visits that many views);
     ``steps``: tracking episode length N, or the insertion's step limit in ``PegInHole-v0``;
     ``image_size``: the wrist image size of ``Estimation-v0`` / ``PegInHole-v0``;
@@ -316,6 +317,8 @@ def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: 
         if policy not in ESTIMATION_POLICIES and not _is_estimation_agent(policy):
             raise ValueError(f"policy {policy!r} does not apply to {env_id}; choose one of {ESTIMATION_POLICIES} "
                              "or activepose_lam<x>")
+        if placement is not None:
+            size_kw["placement"] = placement
         if policy == "candidates":
             env = gym.make(env_id, object=obj, nbv_budget=max(3, views), **size_kw)
             return env, CandidateTourPolicy(env, n_views=views, seed=seed)
@@ -442,6 +445,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--object", default="flange", help="library part name or a CAD file path")
     ap.add_argument("--steps", type=int, default=None,
                     help="tracking: episode length N (default 200); peg-in-hole: insertion step limit (default 250)")
+    ap.add_argument("--placement", default=None,
+                    help="estimation: where the part rests (high_entropy, the env's default; random; hidden_feature)")
     ap.add_argument("--views", type=int, default=3,
                     help="estimation: the NBV budget L (the candidate tour visits that many views)")
     ap.add_argument("--candidates", type=int, default=None, metavar="M",
@@ -486,7 +491,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         env, policy = make_env_and_policy(args.env, policy_name, obj=args.object, seed=args.seed, steps=args.steps,
-                                          views=args.views, image_size=args.image_size, candidates=args.candidates)
+                                          views=args.views, image_size=args.image_size, candidates=args.candidates,
+                                          placement=args.placement)
     except ValueError as e:
         ap.error(str(e))
     if out is not None:

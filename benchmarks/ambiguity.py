@@ -2,7 +2,7 @@
 
     python -m benchmarks.ambiguity [--objects ...] [--assessor embedded|vlm] [--views N] [--seed S] [--out DIR]
                                    [--train-views N] [--env-views N] [--noise-draws R] [--no-ablations] [--reuse]
-                                   [--no-cnn] [--latency-only]
+                                   [--no-cnn] [--latency-only] [--tabulate]
 
 Per part (default: the four library parts and two unseen CAD parts written as STLs in
 millimetres to a temp dir: the benchmark's L-bracket (no symmetry, hardly ever
@@ -47,7 +47,9 @@ noise-redraw rates, for analyses that need no rerun.
 The ablation columns train on only the 2+2 canonical exemplars U/A, or on 2+2 random
 canonical views from the low/high-entropy halves (the paper's text-only / random-exemplar
 VLM variants' analogues).  Writes ``ambiguity.md/.csv``, ``ambiguity_views.csv`` and
-``ambiguity_reliability.png``.
+``ambiguity_reliability.png``. The **headline** table at the top of ``ambiguity.md`` is the AUROC
+against the noise-averaged entropy label (with ``--noise-draws`` > 0), the single-draw AUROC beside
+it; ``--tabulate`` rebuilds ``ambiguity.md`` from an earlier run's ``ambiguity.csv``.
 """
 
 from __future__ import annotations
@@ -250,8 +252,14 @@ def main(argv: list[str] | None = None) -> None:
                     help="only time assess() (wall and CPU) of the cached embedded models -> ambiguity_latency.md")
     ap.add_argument("--no-cnn", action="store_true",
                     help="skip the '+CNN' columns (the model with the optional polar CNN stacked on the features)")
+    ap.add_argument("--tabulate", action="store_true",
+                    help="rewrite ambiguity.md from the ambiguity.csv in --out (no new measurement; the run's "
+                         "provenance is kept and this tabulation is added to it)")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
+    if args.tabulate:
+        tabulate(args.out or RESULTS_DIR)
+        return
 
     import activepose_envs  # noqa: F401  (selects the GL backend)
     from activepose_envs.objects import resolve_object
@@ -416,12 +424,79 @@ def main(argv: list[str] | None = None) -> None:
                       "features (`EmbeddedConfig(cnn=PolarCNNConfig())`, policies/assessors/polar_cnn.py), fitted on "
                       "the same labelled training crops (fit s: its whole fit, CNN included), scored on the same "
                       "held-out and env views; reliability diagram: ambiguity_reliability_cnn.png.")
-        write_table("ambiguity", header, rows, intro, out)
+        write_table("ambiguity", header, rows, intro + "\n\n" + headline_section(header, rows), out)
         write_view_table(view_rows, out / "ambiguity_views.csv")
         draw_reliability(panels, out / "ambiguity_reliability.png")
         if cnn_panels:
             draw_reliability(cnn_panels, out / "ambiguity_reliability_cnn.png")
     print(f"wrote {out / 'ambiguity.md'}")
+
+
+#: The headline of the assessor's quality: AUROC of p_amb against the noise-averaged entropy label
+#: (mean H over the first draw and ``--noise-draws`` redraws >= threshold). One draw of the depth
+#: noise flips up to 13 % of a part's labels while the crop an image model sees stays the same, so
+#: a single draw is no ground truth to hold an image model to; it stays beside it.
+HEADLINE_LABEL = "AUROC entropy (noise-avg label)"
+HEADLINE_TARGET = 0.9
+
+
+def headline_section(header: list[str], rows: list[list]) -> str:
+    """The headline table (markdown) from the wide table's ``header`` / ``rows``: per part the AUROC
+    against the noise-averaged entropy label, the single-draw one beside it, the label flips and
+    the image-only oracle, and whether the headline meets :data:`HEADLINE_TARGET`."""
+    col = {h: i for i, h in enumerate(header)}
+    noise = HEADLINE_LABEL in col
+    head = HEADLINE_LABEL if noise else "AUROC entropy label"
+    cols = [("part", "part"), (head, "AUROC, noise-averaged entropy label (headline)" if noise
+                               else "AUROC, single-draw entropy label (run had no noise redraws)")]
+    if noise:
+        cols += [("AUROC entropy label", "AUROC, single-draw entropy label"),
+                 ("label flips (noise redraw)", "label flips under a noise redraw"),
+                 ("image-only oracle entropy", "image-only oracle (single-draw label)")]
+    cols += [("AUROC estimator wrong", "AUROC, estimator wrong")]
+    cols = [(k, t) for k, t in cols if k in col]
+    lines = [f"## Headline: AUROC of p_amb against the {'noise-averaged' if noise else 'single-draw'} entropy label",
+             "", f"Target: >= {HEADLINE_TARGET} on every part, the unseen CAD files included.", "",
+             "| " + " | ".join(t for _, t in cols) + f" | >= {HEADLINE_TARGET} |", "|" + "---|" * (len(cols) + 1)]
+    for r in rows:
+        v = r[col[head]]
+        ok = isinstance(v, (int, float)) and np.isfinite(v) and v >= HEADLINE_TARGET
+        cells = [f"{x:.3f}" if isinstance(x, float) else str(x) for x in (r[col[k]] for k, _ in cols)]
+        lines.append("| " + " | ".join(cells) + f" | {'yes' if ok else 'no'} |")
+    return "\n".join(lines) + "\n\n## All columns\n"
+
+
+def _csv_value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def tabulate(out: pathlib.Path) -> pathlib.Path:
+    """Rewrite ``<out>/ambiguity.md`` from ``<out>/ambiguity.csv`` with the headline table (no new
+    measurement). The intro and provenance of the run that wrote the csv are kept, and one line
+    naming this tabulation is added to them."""
+    import csv
+
+    out = pathlib.Path(out)
+    csv_path, md_path = out / "ambiguity.csv", out / "ambiguity.md"
+    if not csv_path.is_file() or not md_path.is_file():
+        raise SystemExit(f"--tabulate needs {csv_path} and {md_path} from an earlier run; run the benchmark first")
+    with open(csv_path, newline="") as f:
+        table = list(csv.reader(f))
+    header, rows = table[0], [[_csv_value(x) for x in r] for r in table[1:]]
+    text = md_path.read_text()
+    ends = [k for k in (text.find("\n## Headline"), text.find("\n| part |")) if k >= 0]
+    intro = text[:min(ends)] if ends else text
+    lines = [ln for ln in intro.rstrip().split("\n") if not ln.startswith("- tabulated again")]
+    k = max((i for i, ln in enumerate(lines) if ln.startswith("- machine:")), default=len(lines) - 1)
+    stamp = provenance("benchmarks.ambiguity").split("\n")
+    lines.insert(k + 1, f"- tabulated again from ambiguity.csv: {stamp[0][2:]}, {stamp[1][2:]}, {stamp[2][2:]}")
+    write_table("ambiguity", header, rows, "\n".join(lines) + "\n\n" + headline_section(header, rows), out)
+    return md_path
 
 
 VIEW_COLUMNS = ("part", "view", "p_amb", "entropy", "ambiguous", "top1_wrong", "feature_visible", "stable_index",

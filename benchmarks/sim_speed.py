@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
 
-    env = gym.make("ActivePose/Estimation-v0", object=args.object)
+    env = gym.make("ActivePose/Estimation-v0", object=args.object, placement="random")  # reset cost of any pose
     u = env.unwrapped
     obs, info = env.reset(seed=args.seed)
     model, data = u.model, u.data

@@ -14,7 +14,7 @@ from activepose_envs.geometry import look_at, make_pose, pose_to_vec9
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("ActivePose/Estimation-v0", object="flange", render_mode="rgb_array")
+    e = gym.make("ActivePose/Estimation-v0", object="flange", render_mode="rgb_array", placement="random")
     yield e
     e.close()
 
@@ -22,6 +22,12 @@ def env():
 def test_registered_ids():
     assert "ActivePose/Estimation-v0" in gym.registry
     assert set(activepose_envs.ENV_IDS) <= set(gym.registry)
+
+
+def test_default_placement_is_the_papers_ambiguous_start():
+    e = gym.make("ActivePose/Estimation-v0", object="bolt_plate").unwrapped
+    assert e.placement_name == "high_entropy"
+    e.close()
 
 
 def test_observation_contents(env):

@@ -29,6 +29,8 @@ def _kwargs(env_id: str, size) -> dict:
     kw = {"image_size": size, "noise": False}
     if "/Track" in env_id:
         kw["obs_type"] = "pixels_state"
+    if "Estimation" in env_id:
+        kw["placement"] = "random"  # the image sizes, not the placement, are under test
     return kw
 
 
@@ -174,7 +176,7 @@ def test_tracking_image_size_kwarg_survives_pickling(made):
 def test_estimator_runs_on_a_1280x720_observation():
     from activepose_envs.perception import Observation, RenderCompareEstimator
 
-    env = gym.make("ActivePose/Estimation-v0", object="flange", image_size=(1280, 720))  # with D435 noise
+    env = gym.make("ActivePose/Estimation-v0", object="flange", image_size=(1280, 720), placement="random")  # with D435 noise
     try:
         obs, info = env.reset(seed=0)
         u = env.unwrapped

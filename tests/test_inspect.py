@@ -57,7 +57,8 @@ def _rgba(packed: int) -> tuple[int, int, int, int]:
 def test_nbv_agents_log_hypotheses_candidates_and_the_posterior(tmp_path, peg_models, method):
     est, assessor = peg_models
     env, policy = make_env_and_policy("ActivePose/Estimation-v0", method, obj="peg", seed=AMBIGUOUS_SEED, views=2,
-                                      image_size=(320, 240), candidates=3, assessor=assessor, estimator=est)
+                                      image_size=(320, 240), candidates=3, assessor=assessor, estimator=est,
+                                      placement="random")
     rrd, summary, T_world_base = _record(tmp_path, env, policy, AMBIGUOUS_SEED)
     trace = policy.agent.trace
     moves = [i for i, v in enumerate(trace.views) if v.decision == "move"]
@@ -120,7 +121,7 @@ def test_nbv_agents_log_hypotheses_candidates_and_the_posterior(tmp_path, peg_mo
 def test_fixed_view_is_inspectable_without_candidates(tmp_path, peg_models):
     est, assessor = peg_models
     env, policy = make_env_and_policy("ActivePose/Estimation-v0", "fixed_view", obj="peg", seed=AMBIGUOUS_SEED,
-                                      image_size=(320, 240), estimator=est)
+                                      image_size=(320, 240), estimator=est, placement="random")
     rrd, summary, _ = _record(tmp_path, env, policy, AMBIGUOUS_SEED)
     assert summary["steps"] == 1
     assert "/estimation/hypotheses/0" in rrd.paths and "/estimation/candidates/0" not in rrd.paths

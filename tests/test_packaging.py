@@ -29,7 +29,7 @@ import activepose_envs
 assert "site-packages" in activepose_envs.__file__, activepose_envs.__file__
 for env_id in sorted(activepose_envs.ENV_IDS):
     kw = {"config": __import__("activepose_envs.envs.tracking", fromlist=["TrackingConfig"]).TrackingConfig(n_steps=20)} \
-        if "/Track" in env_id else {"image_size": (160, 120)}
+        if "/Track" in env_id else {"image_size": (160, 120), **({"placement": "random"} if "Estimation" in env_id else {})}
     env = gym.make(env_id, **kw)
     obs, info = env.reset(seed=0)
     env.action_space.seed(0)

@@ -62,7 +62,7 @@ class Rrd:
 @pytest.fixture(scope="module")
 def estimation(tmp_path_factory):
     path = tmp_path_factory.mktemp("viz") / "estimation.rrd"
-    env, policy = make_env_and_policy("ActivePose/Estimation-v0", "candidates", views=2, seed=0)
+    env, policy = make_env_and_policy("ActivePose/Estimation-v0", "candidates", views=2, seed=0, placement="random")
     rec = RerunRecorder(env, path=path)
     events = []
 
@@ -281,7 +281,7 @@ def test_log_extras_accepts_scalars_text_mappings_archetypes_and_custom_kinds(tr
 def test_inspect_cli_writes_an_rrd_with_the_policy_extras(tmp_path, capsys):
     out = tmp_path / "cli.rrd"
     assert inspect_main(["--env", "ActivePose/Estimation-v0", "--policy", "candidates", "--views", "1",
-                         "--out", str(out), "--render-size", "160x120", "--no-depth"]) == 0
+                         "--placement", "random", "--out", str(out), "--render-size", "160x120", "--no-depth"]) == 0
     assert f"rerun {out}" in capsys.readouterr().out
     rrd = Rrd(out)
     assert {"/estimation/candidates/0", "/estimation/nbv", "/world/cameras/world/image/rgb"} <= rrd.paths
@@ -344,7 +344,7 @@ def test_vertex_clustering_keeps_the_shape_and_welds_vertices():
 
 def test_later_episodes_continue_the_timelines_clear_old_extras_and_explain_refusals(tmp_path):
     path = tmp_path / "two.rrd"
-    env, policy = make_env_and_policy("ActivePose/Estimation-v0", "candidates", views=1, seed=0)
+    env, policy = make_env_and_policy("ActivePose/Estimation-v0", "candidates", views=1, seed=0, placement="random")
     rec = RerunRecorder(env, path=path)
     n_hyp = {0: 3, 1: 1, 2: 1}
     rec.add_hook(lambda r, ev: r.log_hypotheses([ev.info["privileged"]["T_base_obj"]] * n_hyp[ev.episode],

@@ -1,7 +1,9 @@
 """``ActivePose/Estimation-v0``: active 6D pose estimation with the wrist camera.
 
-An episode: the object rests on the table (see :mod:`activepose_envs.placement`); the wrist
-camera starts at a view of it. Each step the agent sends
+An episode: the object rests on the table (see :mod:`activepose_envs.placement`; the default,
+``placement="high_entropy"``, is the paper's premise: an ambiguous first view of a configuration
+that some reachable view resolves; ``"random"`` draws any stable pose, ``"hidden_feature"`` one no
+reachable view resolves); the wrist camera starts at a view of it. Each step the agent sends
 
 * ``camera_pose`` (9,): the next camera pose ``T_base_cam`` (OpenCV axes) in the sensing
   arm's base frame as ``[x, y, z, r6d]``;
@@ -86,7 +88,7 @@ class EstimationEnv(gym.Env):
     def __init__(
         self,
         object: str | os.PathLike | Part = "flange",
-        placement: str | Placement = "random",
+        placement: str | Placement = "high_entropy",
         nbv_budget: int = 3,
         render_mode: str | None = None,
         noise: bool = True,
