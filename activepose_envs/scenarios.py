@@ -146,12 +146,32 @@ def random_motion(rng: np.random.Generator, times: NDArray, bounds: MotionBounds
     return out
 
 
-_GENERATORS: dict[str, Callable[[np.random.Generator, NDArray, MotionBounds], NDArray]] = {
+_GENERATORS: dict[str, Callable[[np.random.Generator, NDArray, MotionBounds], NDArray]] = {  # built-ins first
     "linear": linear,
     "circular": circular,
     "occlusion": occlusion,
     "random": random_motion,
 }
+
+
+MotionGenerator = Callable[[np.random.Generator, NDArray, MotionBounds], NDArray]
+
+
+def register_scenario(name: str, generator: MotionGenerator) -> None:
+    """Add a motion ``generator(rng, times, bounds) -> (len(times), 4, 4)`` world poses of the
+    carried part, so ``TrackingEnv(scenario=name)`` runs it (e.g. a scripted sweep for a test or
+    a study). Poses must stay inside ``bounds`` and near the grasp's upright, as the built-in ones
+    do, or the env finds no reachable plan. Re-registering a built-in name is an error."""
+    if name in SCENARIOS:
+        raise ValueError(f"{name!r} is a built-in scenario; register another name")
+    if not callable(generator):
+        raise TypeError(f"the generator of scenario {name!r} must be callable (rng, times, bounds) -> poses")
+    _GENERATORS[name] = generator
+
+
+def scenario_names() -> tuple[str, ...]:
+    """The built-in scenarios and the registered ones."""
+    return tuple(_GENERATORS)
 
 
 def object_motion(
@@ -160,6 +180,9 @@ def object_motion(
 ) -> NDArray[np.float64]:
     """``(n_steps + 1, 4, 4)`` object poses (world frame) at the control instants."""
     if scenario not in _GENERATORS:
-        raise ValueError(f"unknown scenario {scenario!r}; choose one of {SCENARIOS}")
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {scenario_names()}")
     times = np.arange(n_steps + 1) / control_hz
-    return _GENERATORS[scenario](rng, times, bounds)
+    out = np.asarray(_GENERATORS[scenario](rng, times, bounds), dtype=float)
+    if out.shape != (len(times), 4, 4) or not np.all(np.isfinite(out)):
+        raise ValueError(f"scenario {scenario!r} must return ({len(times)}, 4, 4) finite poses, got shape {out.shape}")
+    return out

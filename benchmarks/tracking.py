@@ -11,8 +11,10 @@ with its defaults -- two horizons of 8 DDIM steps averaged per call, the first p
 executed, replanned every 2 control steps -- or the execution the flags give),
 ``diffusion_paper`` (the same checkpoint in the paper's Alg. 2 exactly,
 ``DiffusionTrackerConfig.paper()``: one 10-step sample, the path through the last k_h = 5 of K = 10
-poses, replanned after k_h steps) and ``expert`` (the privileged scripted teleoperator, with the
-``--expert-*`` options given; the demonstrations are recorded by it). With a diffusion method the run also measures the policy's
+poses, replanned after k_h steps), ``expert`` (the privileged scripted teleoperator, with the
+``--expert-*`` options given) and ``planner`` (the privileged planning demonstrator,
+:mod:`policies.tracking.planner`: views over the whole hemisphere weighed over a look-ahead of the
+plan; the demonstrations are recorded by it). With a diffusion method the run also measures the policy's
 inference latency per call (2 torch threads, after the trials) and draws the training curve of
 the checkpoint's ``train.log``.
 
@@ -43,8 +45,11 @@ from .metrics import wilson_interval
 
 from activepose_envs.envs.tracking import SCENARIO_ENV_IDS as SCENARIO_IDS
 METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "expert": "Expert (privileged)",
+                 "planner": "Planning demonstrator (privileged)",
                  "diffusion": "Ours (diffusion)", "diffusion_paper": "Ours, the paper's Alg. 2 execution"}
 DIFFUSION_METHODS = ("diffusion", "diffusion_paper")
+#: Bumped when the planning demonstrator's behaviour changes: its earlier trials are not reused.
+PLANNER_TRIALS_VERSION = 1
 
 _ENVS: dict = {}
 _TRACKERS: dict = {}
@@ -62,6 +67,13 @@ def make_policy(method: str, env, job: dict | None = None):
         from policies.tracking.expert import expert_config_from_args
 
         return ScriptedExpert(env, expert_config_from_args(job))
+    if method == "planner":
+        from policies.tracking.planner import PlanningDemonstrator
+
+        u = env.unwrapped
+        if "planner" not in _TRACKERS:  # the reachability map is one per workcell: load it once per worker
+            _TRACKERS["planner"] = PlanningDemonstrator(u).map
+        return PlanningDemonstrator(u, reach_map=_TRACKERS["planner"])
     if method in DIFFUSION_METHODS:
         import torch
 
@@ -290,6 +302,8 @@ def main(argv: list[str] | None = None) -> None:
         """A method's trial-key suffix and the job fields that build its policy."""
         if m == "expert":
             return expert_tag, expert_opts
+        if m == "planner":
+            return f"|v{PLANNER_TRIALS_VERSION}", {}
         if m not in DIFFUSION_METHODS:
             return "", {}
         cfg = tracker_cfgs[m]  # every departure from the paper's execution keys its own trials

@@ -53,7 +53,7 @@ from ..grasp import HAND_TO_TCP, grasp_for
 from ..kinematics import ArmIK, CameraIK
 from ..objects import Part, resolve_object
 from ..rendering import Renderer, RenderOptions
-from ..scenarios import SCENARIOS, MotionBounds, object_motion
+from ..scenarios import MotionBounds, object_motion, scenario_names
 from ..spaces import PoseVectorSpace
 from ..tracker_noise import TrackerNoise
 from ..visibility import VisibilityConfig, VisibilityModel
@@ -103,8 +103,9 @@ class TrackingEnv(gym.Env):
             config = replace(config, image_size=validate_image_size(image_size))
         image_wh = validate_image_size(config.image_size, "TrackingConfig.image_size")
         est_wh = validate_image_size(config.estimator_image_size, "TrackingConfig.estimator_image_size")
-        if scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {scenario!r}; choose one of {SCENARIOS}")
+        if scenario not in scenario_names():
+            raise ValueError(f"unknown scenario {scenario!r}; choose one of {scenario_names()} "
+                             "(activepose_envs.scenarios.register_scenario adds one)")
         if obs_type not in ("state", "pixels_state"):
             raise ValueError(f"obs_type must be 'state' or 'pixels_state', got {obs_type!r}")
         if tracker not in ("fast", "estimator"):

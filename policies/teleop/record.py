@@ -1,13 +1,16 @@
 """Record tracking demonstrations into a local LeRobotDataset.
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
-        [--episodes 10] [--object flange] [--seed 0] [--teleop expert|keyboard] [--repo-id local/activepose_tracking]
+        [--episodes 10] [--object flange] [--seed 0] [--teleop planner|expert|keyboard] [--repo-id local/activepose_tracking]
         [--state-only] [--max-steps N] [--repair] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
         [--dagger CHECKPOINT [--takeover-visible 0.5] [--takeover-distance-mm 60]
          [--takeover-off-axis-deg 15] [--takeover-hold 10]]
 
 Per scenario it records ``--episodes`` successful demonstrations (~200 frames at 10 Hz) of
-the scripted expert (or you, with ``--teleop keyboard`` in the MuJoCo viewer). Interrupt
+the planning demonstrator (:mod:`policies.tracking.planner`: views over the whole hemisphere
+weighed over a look-ahead of the motion), the scripted expert (``--teleop expert``,
+:mod:`policies.tracking.expert`: a ring search around the current view) or you (``--teleop
+keyboard`` in the MuJoCo viewer). Interrupt
 with Ctrl-C at any time: finished episodes are kept, and running the same command again
 resumes, appending only what is missing (progress is kept per object and scenario in
 ``<root>.progress.json``, so several ``--object`` runs into one root make one multi-part
@@ -111,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None,
                     help="record only the first N control steps of each episode's motion (e.g. its start)")
     ap.add_argument("--max-tries", type=int, default=40, help="per scenario, for the expert's failures")
-    ap.add_argument("--teleop", choices=["expert", "keyboard"], default="expert")
+    ap.add_argument("--teleop", choices=["planner", "expert", "keyboard"], default="planner",
+                    help="who demonstrates: the planning demonstrator (default), the scripted expert, or you")
     ap.add_argument("--state-only", action="store_true", help="no wrist video (poses and actions only)")
     ap.add_argument("--perturb-rot-deg", type=float, default=0.0,
                     help="DART: 1-sigma per axis of the executed aim offset (degrees; 0 = none)")
@@ -153,15 +157,15 @@ def main(argv: list[str] | None = None) -> int:
                                          tau_s=args.perturb_tau)
     except ValueError as e:
         ap.error(str(e))
-    if perturb_cfg.enabled and args.teleop != "expert":
-        ap.error("--perturb-* disturbs the scripted expert's targets; it cannot be used with --teleop keyboard")
+    if perturb_cfg.enabled and args.teleop == "keyboard":
+        ap.error("--perturb-* disturbs the demonstrator's targets; it cannot be used with --teleop keyboard")
     perturbation = ActionPerturbation(perturb_cfg) if perturb_cfg.enabled else None
     takeover = None
     if args.dagger is not None:
         from .dagger import DAggerExecutor, TakeoverConfig
 
-        if perturbation is not None or args.teleop != "expert":
-            ap.error("--dagger runs the learner with the scripted expert as labeller; it cannot be combined "
+        if perturbation is not None or args.teleop == "keyboard":
+            ap.error("--dagger runs the learner with the demonstrator as labeller; it cannot be combined "
                      "with --perturb-* or --teleop keyboard")
         try:
             takeover = TakeoverConfig(min_visible=args.takeover_visible,
@@ -178,6 +182,17 @@ def main(argv: list[str] | None = None) -> int:
         expert_cfg = expert_config_from_args(args)
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
+    shared: dict = {}
+
+    def demonstrator(env, seed: int):
+        """The ``--teleop`` demonstrator for one episode (the planner's reachability map loaded once)."""
+        if args.teleop == "planner":
+            from policies.tracking.planner import PlanningDemonstrator
+
+            planner = PlanningDemonstrator(env, reach_map=shared.get("map"))
+            shared["map"] = planner.map
+            return planner
+        return ScriptedExpert(env, expert_cfg, seed=seed)
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = set(scenarios) - set(SCENARIO_IDS)
@@ -241,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                     run_interactive(env, recorder, seed, TASKS[sc])
                     out_saved = True
                 elif learner is not None:
-                    expert = ScriptedExpert(env, expert_cfg, seed=seed)
+                    expert = demonstrator(env, seed)
                     executor = DAggerExecutor(learner, expert, takeover)
                     out = recorder.record_episode(env, expert, seed=seed, task=TASKS[sc], keep_failed=True,
                                                   executor=executor, max_steps=args.max_steps)
@@ -251,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"{'success' if out.success else 'pose-loss'}; expert drove {100 * st.expert_fraction:.0f} %, "
                         f"{st.takeovers} take-overs {st.reasons})")
                 else:
-                    out = recorder.record_episode(env, ScriptedExpert(env, expert_cfg, seed=seed), seed=seed, task=TASKS[sc],
+                    out = recorder.record_episode(env, demonstrator(env, seed), seed=seed, task=TASKS[sc],
                                                   perturbation=perturbation, max_steps=args.max_steps)
                     out_saved = out.saved
                     say(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
