@@ -93,11 +93,14 @@ def _setup(method_name: str, job: dict):
 #: assessor's geometry stage (``EmbeddedConfig.view_state``, on by default): the methods whose
 #: estimation asks the assessor (Random-NBV, ActivePose and its variants) are rerun; the others
 #: keep their version 11 trials. 13: ``activepose`` is the default posterior agent (Alg. 1 is
-#: ``activepose_paper``); the Alg. 1-based methods keep their version 12 trials.
-RESULTS_VERSION = 13
+#: ``activepose_paper``); the Alg. 1-based methods keep their version 12 trials. 14: the default
+#: agent's G samples the whole hemisphere (``ActivePoseConfig.candidate_sampling``): ``activepose``
+#: is rerun; ``activepose_paper`` keeps its version 13 trials.
+RESULTS_VERSION = 14
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11,
-                                   "random_nbv+pose_servo": 12, "activepose_stopH": 12, "activepose_cnn": 12}
+                                   "random_nbv+pose_servo": 12, "activepose_stopH": 12, "activepose_cnn": 12,
+                                   "activepose_paper": 13}
 
 
 def version_of(method: str) -> int:

@@ -623,11 +623,15 @@ def main(argv: list[str] | None = None) -> None:
     out_jsonl = args.out / "estimation_trials.jsonl"
     from .common import load_done
 
-    done = {k: c for k, r in load_done(out_jsonl).items() if (c := current_record(r)) is not None}
+    records_now = load_done(out_jsonl)
+    done = {k: c for k, r in records_now.items() if (c := current_record(r)) is not None}
     have = defaultdict(set)
     for r in done.values():
         for m in r["methods"]:
             have[(r["object"], r["placement"], r["seed"], r["assessor"])].add(m)
+    for r in records_now.values():  # a placement the part cannot be drawn in: skipped for every method
+        if r.get("skipped"):
+            have[(r["object"], r["placement"], r["seed"], r["assessor"])].update(methods)
     for j in jobs:
         missing = [m for m in methods if m not in have[(object_label(j["object"]), j["placement"], j["seed"], j["assessor"])]]
         j["methods"] = missing
