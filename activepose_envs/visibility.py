@@ -30,6 +30,9 @@ class VisibilityConfig:
     max_depth: float = 2.0
     hit_tolerance: float = 0.004  # a hit this close to the point counts as the point itself
     seed: int = 0
+    #: geom groups the rays test: the visual groups (the default; what a camera sees), or e.g.
+    #: ``(0, 3)``: the cell and the Panda's collision geoms (coarser, several times faster to ray cast)
+    geom_groups: tuple[int, ...] = (0, 1, 2)
 
 
 @dataclass
@@ -63,7 +66,7 @@ class VisibilityModel:
         self.points = np.asarray(pts, dtype=float)
         self.normals = np.asarray(mesh.face_normals[faces], dtype=float)
         self.centre = np.asarray(mesh.bounds.mean(axis=0), dtype=float)
-        self._geomgroup = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # visual groups only
+        self._geomgroup = np.array([int(g in config.geom_groups) for g in range(6)], dtype=np.uint8)
         n = len(self.points)
         self._geomid = np.zeros(n, dtype=np.int32)
         self._dist = np.zeros(n, dtype=np.float64)
@@ -104,6 +107,53 @@ class VisibilityModel:
         n_vis = int(visible.sum())
         bodies, counts = np.unique(hit_body[blocked], return_counts=True)
         return Visibility(n_vis / n_front, in_fov, n_front, n_vis, dict(zip(bodies.tolist(), counts.tolist())))
+
+    def visible_fractions(self, data: mujoco.MjData, eyes: NDArray, target: NDArray,
+                          intrinsics: CameraIntrinsics, static: bool = True) -> NDArray[np.float64]:
+        """Visible fraction of the body from each of ``eyes`` (N, 3), every camera looking at
+        ``target`` with an upright image (:func:`~activepose_envs.geometry.look_at`); 0 where the
+        body's centre is outside the image. The same test as :meth:`compute`, vectorised over the
+        cameras (one ray batch per camera): for planners that weigh many views of one scene.
+        ``static=False`` leaves the static geoms (table, cell) out of the ray test (cheaper, for a
+        part carried above the table)."""
+        cfg = self.config
+        eyes = np.atleast_2d(np.asarray(eyes, dtype=float))
+        R_wo = data.xmat[self.body].reshape(3, 3)
+        p_wo = data.xpos[self.body]
+        pts_w = self.points @ R_wo.T + p_wo  # (P, 3)
+        nrm_w = self.normals @ R_wo.T
+        z = np.asarray(target, dtype=float)[None] - eyes  # (N, 3) optical axes
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        small = np.linalg.norm(x, axis=1) < 1e-6
+        x[small] = np.cross(z[small], [0.0, 1.0, 0.0])
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z], axis=2)  # (N, 3, 3): columns x, y, z of each camera
+        vec = pts_w[None] - eyes[:, None]  # (N, P, 3) camera -> point
+        front = np.einsum("pj,npj->np", nrm_w, -vec) > 0
+        pc = np.einsum("npj,njk->npk", vec, R)  # in each camera's frame
+        centre = np.einsum("nj,njk->nk", (R_wo @ self.centre + p_wo)[None] - eyes, R)
+        in_fov = self._in_image(centre, intrinsics)
+        out = np.zeros(len(eyes))
+        for n in np.flatnonzero(in_fov):
+            nf = int(front[n].sum())
+            if nf == 0:
+                continue
+            idx = np.flatnonzero(front[n] & self._in_image(pc[n], intrinsics))
+            if len(idx) == 0:
+                continue
+            v = vec[n, idx]
+            dist_pts = np.linalg.norm(v, axis=1)
+            v = v / dist_pts[:, None]
+            k = len(idx)
+            geomid, dist = self._geomid[:k], self._dist[:k]
+            mujoco.mj_multiRay(self.model, data, eyes[n].astype(np.float64), np.ascontiguousarray(v).ravel(),
+                               self._geomgroup, static, -1, geomid, dist, None, k, cfg.max_depth * 2)
+            hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
+            blocked = (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance)
+            out[n] = float((~blocked).sum()) / nf
+        return out
 
     def _in_image(self, pc: NDArray, K: CameraIntrinsics) -> NDArray[np.bool_]:
         z = pc[:, 2]

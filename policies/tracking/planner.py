@@ -53,14 +53,16 @@ class PlannerConfig:
 
     replan_every: int = 3  # control steps between plans
     horizon_s: tuple[float, ...] = (0.2, 0.5, 0.9, 1.4)  # look-ahead instants of a plan
-    lookahead: float = 0.6  # s: the camera aims between the part now and this far along its plan
+    lookahead: float = 0.4  # s: the camera aims between the part now and this far along its plan
     preferred_standoff: float = 0.36
     visible_cap: float = 0.8
     min_visible: float = 0.5
     hysteresis: float = 0.08
+    w_worst: float = 0.0  # weight of the worst instant's visibility against the mean over the look-ahead
     w_travel: float = 0.15  # score per second of travel at the joint velocity limit
     w_standoff: float = 0.5  # score per metre off the preferred standoff
-    max_dir_step: float = 0.14  # rad per step the viewing direction may turn (orbit)
+    max_dir_step: float = 0.12  # rad per step the viewing direction may turn (orbit)
+    min_distance: float = 0.26  # m: closer than this the camera backs off before it orbits on
     max_standoff_step: float = 0.02  # m per step
     max_step: float = 0.045  # m per step of the camera target
     max_rot_step: float = 0.25  # rad per step of the camera target
@@ -118,8 +120,10 @@ class PlanningDemonstrator:
         self.map = reach_map or CameraReachabilityMap.for_workcell(e.workcell, config.reach)
         m = e.model
         self._data = mujoco.MjData(m)  # the planner's scratch state; the env's stays untouched
+        # rays against the cell and the arms' collision geoms (convex, a little larger than the
+        # visual meshes: a conservative and several times cheaper occlusion test)
         self._vis = VisibilityModel(m, e.part.mesh, e.ids.object_body,
-                                    VisibilityConfig(n_points=config.visibility_points))
+                                    VisibilityConfig(n_points=config.visibility_points, geom_groups=(0, 3)))
         self._sensing_geoms = set(g for g in mink.get_subtree_geom_ids(m, e.ids.sensing_base_body)
                                   if m.geom_contype[g] or m.geom_conaffinity[g])
         self._other_geoms = set(g for g in mink.get_subtree_geom_ids(m, e.ids.manip_base_body)
@@ -198,27 +202,24 @@ class PlanningDemonstrator:
         qadr = e.ids.sensing_qpos
         for i, (t, (q_m, p)) in enumerate(zip(cfg.horizon_s, states)):
             self._place(q_m)
-            done = np.minimum(1.0, t * hz / np.maximum(steps_needed, 1e-9))
-            for c in cand:
-                if contact[c]:
-                    continue
-                sh = float(done[c])
-                dvec = _slerp_dir(self._dir, cand_dir[c], sh)
-                cam = p + (self._r + sh * (cand_r[c] - self._r)) * dvec
-                d.qpos[qadr] = q_now + sh * (q_at[i, c] - q_now)
-                if cfg.check_contacts and sh >= 1.0:
-                    if arm_contacts(e.model, d, self._sensing_geoms, self._other_geoms):
-                        contact[c] = True
-                        continue
-                else:
-                    mujoco.mj_kinematics(e.model, d)
-                vis = self._vis.compute(d, look_at(cam, p), e.wrist_K_full)
-                visible[i, c] = vis.visible_fraction if vis.in_fov else 0.0
+            if cfg.check_contacts and i == T_len - 1:
+                # at the end of the look-ahead each option's camera is where it was sent: would the
+                # sensing arm (the map's joints there) touch the manipulation arm or the part?
+                for c in cand:
+                    d.qpos[qadr] = q_at[i, c]
+                    contact[c] = arm_contacts(e.model, d, self._sensing_geoms, self._other_geoms)
+            d.qpos[qadr] = q_now  # the rays: the sensing arm where it is (it rarely hides its own camera)
+            mujoco.mj_kinematics(e.model, d)
+            done = np.minimum(1.0, t * hz / np.maximum(steps_needed[cand], 1e-9))
+            dvec = np.array([_slerp_dir(self._dir, cand_dir[c], float(sh)) for c, sh in zip(cand, done)])
+            eyes = p[None] + (self._r + done * (cand_r[cand] - self._r))[:, None] * dvec
+            visible[i, cand] = self._vis.visible_fractions(d, eyes, p, e.wrist_K_full, static=False)
         valid = ok & ~contact
         if not valid.any():
             self.last_plan = None
             return None
-        score = (np.minimum(visible, cfg.visible_cap).mean(axis=0) - cfg.w_travel * steps_needed / hz
+        capped = np.minimum(visible, cfg.visible_cap)
+        score = ((1 - cfg.w_worst) * capped.mean(axis=0) + cfg.w_worst * capped.min(axis=0) - cfg.w_travel * steps_needed / hz
                  - cfg.w_standoff * np.abs(cand_r - cfg.preferred_standoff))
         score = np.where(valid, score, -np.inf)
         # The committed option: the lattice view being moved to, or holding.
@@ -288,12 +289,15 @@ class PlanningDemonstrator:
             self._r += float(np.clip(cfg.preferred_standoff - self._r, -cfg.max_standoff_step / 2, cfg.max_standoff_step / 2))
         p_look = 0.5 * (p_now + p_fut)
         T_wc = e.T_world_cam("wrist")
-        cam_des = p_next + self._r * self._dir
-        step = cam_des - T_wc[:3, 3]
+        cam = T_wc[:3, 3]
+        d_now = (cam - p_now) / max(float(np.linalg.norm(cam - p_now)), 1e-9)
+        if float(np.linalg.norm(cam - p_next)) < cfg.min_distance:
+            self._dir = d_now  # too close to the part (it came at the camera): back off before orbiting on
+        step = p_next + self._r * self._dir - cam
         n = float(np.linalg.norm(step))
         if n > cfg.max_step:
             step *= cfg.max_step / n
-        p_new = T_wc[:3, 3] + step
+        p_new = cam + step
         R_new = _swing_capped(T_wc[:3, :3], p_new, p_look, cfg.max_rot_step, cfg.max_roll_step)
         return pose_to_vec9(e.T_base_world @ make_pose(R_new, p_new) @ T_C_E)
 
