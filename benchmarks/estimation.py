@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from activepose_envs.cache import cache_dir
 from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
                      write_table)
 from .metrics import sign_test, wilson_interval
+from .parts import DEFAULT_OBJECTS, UNSEEN_DIR, object_label, resolve_objects  # noqa: F401  (UNSEEN_DIR: API)
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
@@ -70,8 +70,6 @@ LABELS = {
     "activepose_stopH": "Alg. 1, stop needs p_amb < tau and H < 0.15",
     "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
 }
-DEFAULT_OBJECTS = "flange,keyed_shaft,bolt_plate,peg,unseen,unseen_hex"
-UNSEEN_DIR = cache_dir("benchmark_cad")  # $ACTIVEPOSE_CACHE_DIR/benchmark_cad
 
 
 PLACEMENTS = "high_entropy,random,hidden_feature"
@@ -119,27 +117,6 @@ class MemoEstimator:
 
     def clear(self) -> None:
         self._memo.clear()
-
-
-def resolve_objects(spec: str) -> list[str]:
-    """Object names/paths; ``unseen`` / ``unseen_hex`` = CAD files that are not in the library,
-    written here: the L-bracket of the estimator benchmark (no symmetry) and the ambiguity
-    benchmark's near-symmetric hexagonal bar."""
-    out = []
-    for o in [s.strip() for s in spec.split(",") if s.strip()]:
-        if o in ("unseen", "unseen_hex"):
-            from .unseen_parts import write_bracket, write_hex_bar
-
-            path = UNSEEN_DIR / ("l_bracket_mm.stl" if o == "unseen" else "hex_bar_mm.stl")
-            if not path.is_file():
-                (write_bracket if o == "unseen" else write_hex_bar)(path)
-            o = str(path)
-        out.append(o)
-    return out
-
-
-def object_label(o: str) -> str:
-    return pathlib.Path(o).stem if ("/" in o or o.endswith((".stl", ".obj", ".ply"))) else o
 
 
 def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
