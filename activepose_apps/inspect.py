@@ -26,7 +26,8 @@ Policies:
   ``random_nbv+pose_servo``, ...; default ``fixed_view+pose_servo``): the estimation agent,
   the scripted grasp and carry, then the insertion with the method's camera policy.
 * ``ActivePose/Track*-v0``: ``pose_servo`` (PBVS), ``world_camera`` (the fixed world camera
-  tracks; the env is made with ``tracker_camera="world"``), ``expert`` (the privileged scripted
+  tracks; the env is made with ``tracker_camera="world"``), ``planner`` (the privileged planning
+  demonstrator that records the demonstrations), ``expert`` (the privileged scripted
   teleoperator, the default) and ``diffusion`` (the shipped diffusion-policy tracker,
   :class:`policies.tracking.diffusion.DiffusionTracker` with its default checkpoint and settings,
   its sampling noise seeded with ``--seed`` as in ``benchmarks.tracking``; loads torch).
@@ -65,9 +66,9 @@ from numpy.typing import NDArray
 #: ``ActivePose/Estimation-v0`` agents (``make_agent`` names; also ``activepose_lam<x>``).
 ESTIMATION_AGENTS = ("activepose", "activepose_paper", "fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv",
                      "activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop", "activepose_stopH",
-                     "activepose_cnn", "activepose_ex_canonical", "activepose_ex_random")
+                     "activepose_cnn", "activepose_ex_canonical", "activepose_ex_random", "activepose_cone")
 ESTIMATION_POLICIES = ("candidates",) + ESTIMATION_AGENTS
-TRACKING_POLICIES = ("pose_servo", "world_camera", "expert", "diffusion")
+TRACKING_POLICIES = ("pose_servo", "world_camera", "expert", "planner", "diffusion")
 #: ``ActivePose/PegInHole-v0`` methods (:data:`policies.assembly.methods.METHODS`).
 ASSEMBLY_POLICIES = ("fixed_view+pose_servo", "fixed_view+world_camera", "random_nbv+pose_servo", "activepose",
                      "activepose_paper", "activepose_stopH", "activepose_cnn", "oracle+pose_servo")
@@ -345,6 +346,10 @@ def make_env_and_policy(env_id: str, policy: str, *, obj: str = "flange", seed: 
             from policies.tracking.diffusion import DiffusionTracker
 
             return env, DiffusionTracker(seed=seed)  # the sampling noise benchmarks.tracking gives this trial
+        if policy == "planner":
+            from policies.tracking.planner import PlanningDemonstrator
+
+            return env, PlanningDemonstrator(env.unwrapped)
         pol = {"pose_servo": PoseServoPolicy, "world_camera": WorldCameraPolicy}.get(policy)
         return env, (pol() if pol is not None else ScriptedExpert(env, seed=seed))
     raise ValueError(f"unknown env {env_id!r}; use ActivePose/Estimation-v0, ActivePose/PegInHole-v0 or "

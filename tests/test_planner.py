@@ -154,3 +154,13 @@ def test_bad_settings_are_refused_with_what_to_fix(sweep_env):
         TrackingEnv(scenario="no_such_motion")
     with pytest.raises(RuntimeError, match="reset"):
         PlanningDemonstrator(sweep_env).act({})
+
+
+def test_the_planner_is_inspectable_from_the_command_line_api():
+    from activepose_apps.inspect import TRACKING_POLICIES, make_env_and_policy
+
+    assert "planner" in TRACKING_POLICIES
+    env, policy = make_env_and_policy("ActivePose/TrackLinear-v0", "planner", steps=5)
+    assert isinstance(policy, PlanningDemonstrator)
+    assert run_episode(env, policy, seed=0).steps == 5
+    env.close()
