@@ -18,7 +18,7 @@ joints, :func:`arm_contacts`). It depends on the workcell's sensing arm and on
 :class:`ReachabilityMapConfig` (both in its key). The default map ships with the package
 (``camera_reachability.npz``, written by ``python -m activepose_envs.reachability_map
 --package-data``); any other map (another config, a changed workcell) is built on first use (about
-ten minutes on two cores for the default grid, with a progress bar) and cached under
+16 minutes on two busy cores for the default grid, with a progress bar) and cached under
 ``$ACTIVEPOSE_CACHE_DIR/reachability`` (:mod:`activepose_envs.cache`).
 """
 

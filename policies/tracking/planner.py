@@ -4,29 +4,31 @@ The scripted expert (:mod:`policies.tracking.expert`) searches a ring of directi
 current view; when the manipulation arm's sweep hides the part faster than a ring can escape, it
 loses the part although clear, reachable views exist. This demonstrator plans instead:
 
-* **Views.** Every ``replan_every`` control steps it weighs the lattice views of the camera
-  reachability map (:mod:`activepose_envs.reachability_map`: 32 directions over the hemisphere x
-  2 standoffs), anchored at the part's planned position.
+* **Views.** Every ``replan_every`` control steps it weighs holding the current view against the
+  lattice views of the camera reachability map (:mod:`activepose_envs.reachability_map`: 32
+  directions over the hemisphere x 2 standoffs), anchored at the part's planned position.
 * **Look-ahead.** It is the teleoperator, so it reads the plan (privileged, like the expert's
-  ``anticipation="plan"``): for each view it follows the camera's path there (an orbit about the
-  part at ``max_dir_step`` per step, the standoff at ``max_standoff_step``) over ``horizon_s``, and
-  at each instant places the part and the manipulation arm where the plan puts them and the
-  sensing arm at the map's joints (interpolated from the current joints along the way).
-* **Score.** The mean over the instants of the part's visible fraction (ray cast through both
-  arms and the cell, :class:`~activepose_envs.visibility.VisibilityModel`, capped at
-  ``visible_cap``: beyond it more is not better), minus ``w_travel`` times the time to get there
-  at the sensing arm's joint velocity limit, minus ``w_standoff`` per metre off the preferred
-  standoff. A view the arm cannot reach (the map) at any instant, or where the sensing arm would
-  touch the manipulation arm or the part, is out.
-* **Commitment.** It keeps its committed view unless another scores ``hysteresis`` more, or the
-  committed one falls below ``min_visible`` (so it does not dither between near-equal views).
-* **Execution.** Every step it orbits towards the committed view and aims at the part's planned
-  position ``lookahead`` ahead (the expert's ``aim="swing"``), each step capped in translation and
-  rotation; the env's IK executes the flange target within the joint velocity limits.
+  ``anticipation="plan"``): for each option it follows the camera's path there (an orbit about the
+  part at ``max_dir_step`` per step, the standoff at ``max_standoff_step``, no faster than the
+  map's joints allow at ``joint_velocity``) over ``horizon_s``, and at each instant places the part
+  and the manipulation arm where the plan puts them and ray casts the part's visible fraction
+  (:meth:`~activepose_envs.visibility.VisibilityModel.visible_fractions`, against the cell's and
+  the arms' collision geoms; the sensing arm stays where it is for the rays).
+* **Score.** The mean visible fraction over the instants (capped at ``visible_cap``: beyond it more
+  is not better), minus ``w_travel`` per second to get there, minus ``w_standoff`` per metre off
+  the preferred standoff. An option the map says the arm cannot reach at some instant, or where the
+  sensing arm at the map's joints would touch the manipulation arm or the part at the end of the
+  look-ahead, is out.
+* **Commitment.** It keeps its committed option unless another scores ``hysteresis`` more, or the
+  committed one falls below ``min_visible`` at some instant (so it does not dither).
+* **Execution.** Every step it orbits from where the camera *is* towards the committed view (backing
+  off first when the part is closer than ``min_distance``) and aims between the part now and its
+  planned position ``lookahead`` ahead (the expert's ``aim="swing"``), each step capped in
+  translation and rotation; the env's IK executes the flange target within the joint velocity limits.
 
-Its cost is one plan per ``replan_every`` steps (~64 views x 4 instants of ray casts, no IK): a
-recording runs at several times real time (``benchmarks.tracking --methods planner`` reports the
-policy time per step).
+Its cost is one plan per ``replan_every`` steps (65 options x 4 instants of ray casts, no IK;
+~38 ms): 16 ms of planning per control step, recording at about 5x real time on these two cores
+(``benchmarks.tracking --methods planner`` reports the policy time per step).
 """
 
 from __future__ import annotations
