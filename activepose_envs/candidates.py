@@ -76,6 +76,14 @@ class CandidateSet:
     time_ms: float
 
 
+def _perpendicular_basis(axis: NDArray) -> tuple[NDArray, NDArray]:
+    """Two unit vectors that make a right-handed orthonormal basis with the unit ``axis``."""
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
 def _roll_aligned_look_at(eye: NDArray, target: NDArray, R_ref: NDArray) -> NDArray:
     """Look-at pose whose image x axis is as close as possible to ``R_ref``'s."""
     T = look_at(eye, target)
@@ -119,10 +127,7 @@ class CandidateGenerator:
         d0 = T_base_cam[:3, 3] - p_obj
         d0 /= np.linalg.norm(d0)
         up = self._up_base
-        helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
-        e1 = np.cross(up, helper)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(up, e1)
+        e1, e2 = _perpendicular_basis(up)
         s_lo, s_hi = np.sin(np.radians(cfg.min_elevation_deg)), np.sin(np.radians(cfg.max_elevation_deg))
         golden = np.pi * (3.0 - np.sqrt(5.0))
         offset, u0 = rng.uniform(0, 2 * np.pi), rng.uniform()
@@ -144,11 +149,7 @@ class CandidateGenerator:
         p_obj = np.asarray(p_base_obj, dtype=float)
         d0 = T_base_cam[:3, 3] - p_obj
         d0 /= np.linalg.norm(d0)
-        # An orthonormal basis around the current direction.
-        helper = np.array([1.0, 0, 0]) if abs(d0[0]) < 0.9 else np.array([0, 1.0, 0])
-        e1 = np.cross(d0, helper)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(d0, e1)
+        e1, e2 = _perpendicular_basis(d0)  # an orthonormal basis around the current direction
         lo, hi = np.cos(np.radians(cfg.min_angle_deg)), np.cos(np.radians(cfg.cone_deg))
         out = []
         sin_min_el = np.sin(np.radians(cfg.min_elevation_deg))

@@ -42,6 +42,8 @@ from .workcell import Workcell
 FORMAT = 1
 #: The default map, shipped with the package (its key is checked before it is used).
 PACKAGED_MAP = pathlib.Path(__file__).with_name("camera_reachability.npz")
+#: Maps loaded in this process, by key (:meth:`CameraReachabilityMap.for_workcell`).
+_LOADED: dict[str, "CameraReachabilityMap"] = {}
 
 
 @dataclass(frozen=True)
@@ -137,15 +139,18 @@ class CameraReachabilityMap:
     def for_workcell(cls, wc: Workcell, config: ReachabilityMapConfig = ReachabilityMapConfig(),
                      use_cache: bool = True) -> "CameraReachabilityMap":
         """The map of ``wc``'s sensing arm: the shipped one when its key matches, else read from the
-        cache, or built (progress bar) and cached."""
+        cache, or built (progress bar) and cached. Loaded once per process and key (every planner of
+        a recording or a benchmark worker shares it; ``use_cache=False`` builds anew)."""
         key = map_key(wc, config)
-        if use_cache and PACKAGED_MAP.is_file():
-            shipped = cls._read(PACKAGED_MAP, config, key)
-            if shipped is not None:
-                return shipped
-        path = cache_dir("reachability", f"camera-map-{key}.npz")
-        return load_or_build(path, lambda p: cls._read(p, config, key), lambda: cls.build(wc, config),
-                             lambda p, v: v.save(p, key), use_cache=use_cache)
+        if use_cache and key in _LOADED:
+            return _LOADED[key]
+        m = cls._read(PACKAGED_MAP, config, key) if use_cache and PACKAGED_MAP.is_file() else None
+        if m is None:
+            path = cache_dir("reachability", f"camera-map-{key}.npz")
+            m = load_or_build(path, lambda p: cls._read(p, config, key), lambda: cls.build(wc, config),
+                              lambda p, v: v.save(p, key), use_cache=use_cache)
+        _LOADED[key] = m
+        return m
 
     def save(self, path: pathlib.Path | str, key: str) -> pathlib.Path:
         """Write the map (atomically) with its ``key`` (:func:`map_key`)."""

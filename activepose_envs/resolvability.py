@@ -206,6 +206,21 @@ def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: N
     return True, worst
 
 
+def some_view_resolves(scene, cameras: list[NDArray], T_base_obj: NDArray, T_base_table: NDArray,
+                       symmetries: NDArray, intrinsics: CameraIntrinsics,
+                       config: ResolvabilityConfig = ResolvabilityConfig()) -> bool:
+    """Does any of the camera poses ``cameras`` (each ``T_base_cam``) resolve the part at
+    ``T_base_obj`` on the table ``T_base_table`` (:func:`view_resolves`)? ``True`` for a part
+    without near-symmetries (nothing to tell apart)."""
+    if not len(symmetries):
+        return True
+    for T_base_cam in cameras:
+        T_cam_base = invert(T_base_cam)
+        if view_resolves(scene, T_cam_base @ T_base_obj, T_cam_base @ T_base_table, symmetries, intrinsics, config)[0]:
+            return True
+    return False
+
+
 def _cache_path(part: Part, T_rest: NDArray, config: ResolvabilityConfig) -> pathlib.Path:
     key = hashlib.sha1(json.dumps(asdict(config), sort_keys=True).encode() + np.round(T_rest, 6).tobytes())
     return cache_dir("resolvability", f"{part.content_hash[:16]}-{key.hexdigest()[:16]}.npz")
@@ -275,4 +290,4 @@ def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_re
 
 
 __all__ = ["ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
-           "near_symmetries", "part_symmetries", "rest_resolvability", "view_resolves"]
+           "near_symmetries", "part_symmetries", "rest_resolvability", "some_view_resolves", "view_resolves"]

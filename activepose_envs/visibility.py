@@ -73,7 +73,6 @@ class VisibilityModel:
 
     def compute(self, data: mujoco.MjData, T_world_cam: NDArray, intrinsics: CameraIntrinsics) -> Visibility:
         """Visibility of the body from an OpenCV camera at ``T_world_cam``."""
-        cfg = self.config
         R_wo = data.xmat[self.body].reshape(3, 3)
         p_wo = data.xpos[self.body]
         pts_w = self.points @ R_wo.T + p_wo
@@ -92,21 +91,26 @@ class VisibilityModel:
         idx = np.flatnonzero(ok)
         if len(idx) == 0:
             return Visibility(0.0, in_fov, n_front, 0)
-        vec = pts_w[front][idx] - cam
-        dist_pts = np.linalg.norm(vec, axis=1)
-        vec = vec / dist_pts[:, None]
-        k = len(idx)
-        geomid, dist = self._geomid[:k], self._dist[:k]
-        mujoco.mj_multiRay(self.model, data, cam.astype(np.float64), np.ascontiguousarray(vec).ravel(),
-                           self._geomgroup, True, -1, geomid, dist, None, k, cfg.max_depth * 2)
-        hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
-        visible = (hit_body == self.body) | ((geomid < 0) | (dist >= dist_pts - cfg.hit_tolerance))
-        # A ray that hits another body clearly in front of the point is occluded.
-        blocked = (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance)
-        visible &= ~blocked
-        n_vis = int(visible.sum())
+        blocked, hit_body = self._blocked(data, cam, pts_w[front][idx] - cam, static=True)
+        n_vis = int((~blocked).sum())
         bodies, counts = np.unique(hit_body[blocked], return_counts=True)
         return Visibility(n_vis / n_front, in_fov, n_front, n_vis, dict(zip(bodies.tolist(), counts.tolist())))
+
+    def _blocked(self, data: mujoco.MjData, eye: NDArray, vec: NDArray, static: bool
+                 ) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+        """Ray cast from ``eye`` along ``vec`` (K, 3) (eye -> surface point): ``(blocked (K,), the
+        body each ray hit, -1 for none)``. A ray that hits another body clearly in front of its
+        point (by more than ``hit_tolerance``) is blocked; one that hits the part itself, nothing,
+        or something at or behind the point is not."""
+        cfg = self.config
+        dist_pts = np.linalg.norm(vec, axis=1)
+        unit = vec / dist_pts[:, None]
+        k = len(vec)
+        geomid, dist = self._geomid[:k], self._dist[:k]
+        mujoco.mj_multiRay(self.model, data, np.asarray(eye, dtype=np.float64), np.ascontiguousarray(unit).ravel(),
+                           self._geomgroup, static, -1, geomid, dist, None, k, cfg.max_depth * 2)
+        hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
+        return (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance), hit_body
 
     def visible_fractions(self, data: mujoco.MjData, eyes: NDArray, target: NDArray,
                           intrinsics: CameraIntrinsics, static: bool = True) -> NDArray[np.float64]:
@@ -116,7 +120,6 @@ class VisibilityModel:
         cameras (one ray batch per camera): for planners that weigh many views of one scene.
         ``static=False`` leaves the static geoms (table, cell) out of the ray test (cheaper, for a
         part carried above the table)."""
-        cfg = self.config
         eyes = np.atleast_2d(np.asarray(eyes, dtype=float))
         R_wo = data.xmat[self.body].reshape(3, 3)
         p_wo = data.xpos[self.body]
@@ -143,15 +146,7 @@ class VisibilityModel:
             idx = np.flatnonzero(front[n] & self._in_image(pc[n], intrinsics))
             if len(idx) == 0:
                 continue
-            v = vec[n, idx]
-            dist_pts = np.linalg.norm(v, axis=1)
-            v = v / dist_pts[:, None]
-            k = len(idx)
-            geomid, dist = self._geomid[:k], self._dist[:k]
-            mujoco.mj_multiRay(self.model, data, eyes[n].astype(np.float64), np.ascontiguousarray(v).ravel(),
-                               self._geomgroup, static, -1, geomid, dist, None, k, cfg.max_depth * 2)
-            hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
-            blocked = (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance)
+            blocked, _ = self._blocked(data, eyes[n], vec[n, idx], static)
             out[n] = float((~blocked).sum()) / nf
         return out
 

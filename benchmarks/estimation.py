@@ -44,7 +44,7 @@ from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
                      write_table)
 from .metrics import sign_test, wilson_interval
-from .parts import DEFAULT_OBJECTS, UNSEEN_DIR, object_label, resolve_objects  # noqa: F401  (UNSEEN_DIR: API)
+from .parts import DEFAULT_OBJECTS, object_label, resolve_objects
 
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
@@ -221,9 +221,8 @@ def oracle_within_g(ctx: dict, seed: int) -> dict:
     """The view oracle of one trial: is there a resolving view among G's candidates around the
     first view (the true pose, the twin rule of :mod:`activepose_envs.resolvability`), and is the
     configuration resolvable from anywhere reachable (``info["resolvable"]``)?"""
-    from activepose_envs.geometry import invert
     from activepose_envs.object_scene import ObjectScene, ObjectSceneConfig
-    from activepose_envs.resolvability import part_symmetries, view_resolves
+    from activepose_envs.resolvability import part_symmetries, some_view_resolves
     from policies.estimation import make_agent
 
     env = ctx["env"].unwrapped
@@ -238,14 +237,9 @@ def oracle_within_g(ctx: dict, seed: int) -> dict:
     T_obj = info["privileged"]["T_base_obj"]
     T_cam = np.asarray(obs["camera_pose"], dtype=float)
     cset = agent.generator.generate(T_cam, (T_obj @ agent._centre)[:3], agent._agent_qpos(obs, T_obj), agent.rng)
-    within = False
-    for c in cset.candidates:
-        T_cam_base = invert(c.T_base_cam)
-        if view_resolves(o["scene"], T_cam_base @ T_obj, T_cam_base @ env.T_base_world, o["S"], env.intrinsics)[0]:
-            within = True
-            break
-    return {"resolvable": info.get("resolvable"), "within_G": bool(within) if len(o["S"]) else True,
-            "n_candidates": len(cset.candidates)}
+    within = some_view_resolves(o["scene"], [c.T_base_cam for c in cset.candidates], T_obj, env.T_base_world, o["S"],
+                                env.intrinsics)
+    return {"resolvable": info.get("resolvable"), "within_G": within, "n_candidates": len(cset.candidates)}
 
 
 class _NoAssessor:

@@ -70,10 +70,7 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "planner":
         from policies.tracking.planner import PlanningDemonstrator
 
-        u = env.unwrapped
-        if "planner" not in _TRACKERS:  # the reachability map is one per workcell: load it once per worker
-            _TRACKERS["planner"] = PlanningDemonstrator(u).map
-        return PlanningDemonstrator(u, reach_map=_TRACKERS["planner"])
+        return PlanningDemonstrator(env.unwrapped)
     if method in DIFFUSION_METHODS:
         import torch
 

@@ -27,10 +27,9 @@ def within_g(env, part, samplings: list[str], seed: int, cache: dict) -> dict[st
     """Per sampling: is a resolving view among G's candidates around the first view of ``seed``?
     ``None`` when the placement cannot be drawn for this part."""
     from activepose_envs.candidates import CandidateConfig, CandidateGenerator
-    from activepose_envs.geometry import invert
     from activepose_envs.kinematics import CameraIK
     from activepose_envs.object_scene import ObjectScene, ObjectSceneConfig
-    from activepose_envs.resolvability import part_symmetries, view_resolves
+    from activepose_envs.resolvability import part_symmetries, some_view_resolves
 
     u = env.unwrapped
     try:
@@ -46,15 +45,13 @@ def within_g(env, part, samplings: list[str], seed: int, cache: dict) -> dict[st
     T_obj = info["privileged"]["T_base_obj"]
     T_cam = np.asarray(obs["camera_pose"], dtype=float)
     qpos = u.data.qpos.copy()
+    if not len(cache["S"]):
+        return {s: True for s in samplings}  # nothing to tell apart: no candidates needed
     out = {}
     for s, gen in cache["gens"].items():
-        if not len(cache["S"]):
-            out[s] = True  # nothing to tell apart
-            continue
         cset = gen.generate(T_cam, (T_obj @ cache["centre"])[:3], qpos, np.random.default_rng(seed))
-        out[s] = any(view_resolves(cache["scene"], invert(c.T_base_cam) @ T_obj,
-                                   invert(c.T_base_cam) @ u.T_base_world, cache["S"], u.intrinsics)[0]
-                     for c in cset.candidates)
+        out[s] = some_view_resolves(cache["scene"], [c.T_base_cam for c in cset.candidates], T_obj, u.T_base_world,
+                                    cache["S"], u.intrinsics)
     return out
 
 

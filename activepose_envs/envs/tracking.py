@@ -242,10 +242,11 @@ class TrackingEnv(gym.Env):
         d.qvel[:] = 0
         mujoco.mj_forward(m, d)
 
-    def put_object_in_hand(self) -> NDArray:
-        """Write the part's free-joint qpos where the hand (its pose in ``data``, as last computed)
-        holds it (``T_hand_obj``); returns that world pose.  The caller recomputes the kinematics."""
-        d, ids = self.data, self.ids
+    def put_object_in_hand(self, data: mujoco.MjData | None = None) -> NDArray:
+        """Write the part's free-joint qpos where the hand (its pose in ``data``, as last computed;
+        default the env's own state) holds it (``T_hand_obj``); returns that world pose.  The caller
+        recomputes the kinematics."""
+        d, ids = (self.data if data is None else data), self.ids
         hand = self.model.site_bodyid[ids.tcp_site]
         T_world_obj = make_pose(d.xmat[hand].reshape(3, 3), d.xpos[hand]) @ self.T_hand_obj
         a = ids.object_qpos

@@ -182,16 +182,13 @@ def main(argv: list[str] | None = None) -> int:
         expert_cfg = expert_config_from_args(args)
     except ValueError as e:
         ap.error(f"--expert-*: {e}")
-    shared: dict = {}
 
     def demonstrator(env, seed: int):
-        """The ``--teleop`` demonstrator for one episode (the planner's reachability map loaded once)."""
+        """The ``--teleop`` demonstrator for one episode."""
         if args.teleop == "planner":
             from policies.tracking.planner import PlanningDemonstrator
 
-            planner = PlanningDemonstrator(env, reach_map=shared.get("map"))
-            shared["map"] = planner.map
-            return planner
+            return PlanningDemonstrator(env)
         return ScriptedExpert(env, expert_cfg, seed=seed)
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.geometry import axis_angle_to_matrix, look_at, make_pose, pose_to_vec9
+from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9
 from activepose_envs.reachability_map import CameraReachabilityMap, ReachabilityMapConfig, arm_contacts
 from activepose_envs.visibility import VisibilityConfig, VisibilityModel
 
@@ -152,14 +152,7 @@ class PlanningDemonstrator:
         e, d = self.env, self._data
         d.qpos[e.ids.manip_qpos[:7]] = q_manip
         mujoco.mj_kinematics(e.model, d)
-        hand = e.model.site_bodyid[e.ids.tcp_site]
-        T = make_pose(d.xmat[hand].reshape(3, 3), d.xpos[hand]) @ e.T_hand_obj
-        a = e.ids.object_qpos
-        d.qpos[a: a + 3] = T[:3, 3]
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, T[:3, :3].ravel())
-        d.qpos[a + 3: a + 7] = q
-        return T[:3, 3].copy()
+        return e.put_object_in_hand(d)[:3, 3].copy()
 
     def _sync(self) -> None:
         """The scratch state from the env's, the occlusion scenario's occluder parked: it sweeps
@@ -241,12 +234,7 @@ class PlanningDemonstrator:
 
     # ------------------------------------------------------------------ policy API
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
-        e = self.env
-        p = e.data.xpos[e.ids.object_body]
-        cam = e.T_world_cam("wrist")[:3, 3]
-        v = cam - p
-        self._r = float(np.linalg.norm(v))
-        self._dir = v / self._r
+        self._from_camera()
         self._view = None
         self._planned = False
         self._k = 0
@@ -272,15 +260,15 @@ class PlanningDemonstrator:
             raise RuntimeError("PlanningDemonstrator.reset(obs, info) must be called first")
         e, cfg = self.env, self.config
         hz = e.config.control_hz
+        self._from_camera()  # plan and orbit on from where the camera is, not from where it was sent
+        d_now = self._dir.copy()
         if self._k % cfg.replan_every == 0 or not self._planned:
-            self._from_camera()
             self.plan()
         self._k += 1
         p_now = e.data.xpos[e.ids.object_body].copy()
         self._sync()
         _, p_fut = self._planned_state(e._t + int(round(cfg.lookahead * hz)))
         _, p_next = self._planned_state(e._t + 1)
-        self._from_camera()  # orbit on from where the camera is, not from where it was sent
         if self._view is not None:
             target_dir = self.map.directions[self._view[0]]
             target_r = float(self.map.standoffs[self._view[1]])
@@ -292,7 +280,6 @@ class PlanningDemonstrator:
         p_look = 0.5 * (p_now + p_fut)
         T_wc = e.T_world_cam("wrist")
         cam = T_wc[:3, 3]
-        d_now = (cam - p_now) / max(float(np.linalg.norm(cam - p_now)), 1e-9)
         if float(np.linalg.norm(cam - p_next)) < cfg.min_distance:
             self._dir = d_now  # too close to the part (it came at the camera): back off before orbiting on
         step = p_next + self._r * self._dir - cam
