@@ -8,6 +8,16 @@ the image roll closest to the current camera. Directions below ``min_elevation_d
 the table are rejected before IK. Each pose is checked with :class:`CameraIK`; G keeps the
 feasible ones and samples more, up to ``max_samples``, until ``M`` survive.
 
+Most of G's time is IK that fails: with the hemisphere, ~60 % of the sampled poses are out of
+the sensing arm's reach, and a failing solve runs until it stalls. :data:`SCREENING` (the default
+agent's) rejects before IK a camera farther than ``max_reach`` from the arm's shoulder (the
+joint-2 axis), and gives up a solve after ``ik_stall_window`` iterations without progress instead
+of the execution IK's 30. It halves G's time (about 370 -> 180 ms for M = 12 from the hemisphere)
+and rarely changes what G returns (docs/experiments/estimation.md, "G's IK cost"): of 944
+hemisphere poses of the benchmark's first views none of the feasible cameras was farther than
+0.74 m from the shoulder, and on 60 first views the candidates were the same but for one view,
+where the short window gave up on one slowly converging solve and G drew another candidate.
+
 ``CandidateConfig(sampling="hemisphere")`` (the default agent's) draws the directions over the
 whole hemisphere above ``min_elevation_deg`` instead, evenly spread: a feature that faces the
 table sideways (a flange lying on its face shows its notch only in the rim wall) is seen only
@@ -22,11 +32,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import invert, look_at
 from .kinematics import CameraIK, IKResult
+from .workcell import SENSING
 
 
 @dataclass(frozen=True)
@@ -46,6 +58,12 @@ class CandidateConfig:
     #: candidates; "mixed": half of each batch from each.
     sampling: str = "cone"
     max_elevation_deg: float = 85.0
+    #: cameras farther than this from the sensing arm's shoulder (metres) are rejected before IK
+    #: (None: every pose is solved; :data:`SCREENING`: 0.78)
+    max_reach: float | None = None
+    #: G's solves give up after this many iterations without progress (None: the IK's own
+    #: setting; :data:`SCREENING`: 10)
+    ik_stall_window: int | None = None
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLINGS:
@@ -53,9 +71,16 @@ class CandidateConfig:
         if not 0 <= self.min_elevation_deg < self.max_elevation_deg <= 90:
             raise ValueError("CandidateConfig needs 0 <= min_elevation_deg < max_elevation_deg <= 90, got "
                              f"{self.min_elevation_deg} and {self.max_elevation_deg}")
+        if self.max_reach is not None and not self.max_reach > 0:
+            raise ValueError(f"CandidateConfig.max_reach must be > 0 metres or None, got {self.max_reach}")
+        if self.ik_stall_window is not None and self.ik_stall_window < 1:
+            raise ValueError(f"CandidateConfig.ik_stall_window must be >= 1 or None, got {self.ik_stall_window}")
 
 
 SAMPLINGS = ("cone", "hemisphere", "mixed")
+#: The default agent's screening of G's poses before and during IK (module docstring):
+#: ``CandidateConfig(**SCREENING)``.
+SCREENING = {"max_reach": 0.78, "ik_stall_window": 10}
 
 
 @dataclass
@@ -105,6 +130,13 @@ class CandidateGenerator:
         self.config = config
         # Table normal in the sensing-arm base frame.
         self._up_base = invert(ik.wc.T_world_base("sensing"))[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        #: the shoulder (joint 2's axis, fixed in the base frame whatever the joints)
+        self.shoulder_base = _shoulder_in_base(ik)
+
+    def out_of_reach(self, T_base_cam: NDArray) -> bool:
+        """Whether the camera of ``T_base_cam`` is farther than ``max_reach`` from the shoulder."""
+        r = self.config.max_reach
+        return r is not None and float(np.linalg.norm(T_base_cam[:3, 3] - self.shoulder_base)) > r
 
     def sample_poses(self, T_base_cam: NDArray, p_base_obj: NDArray, n: int, rng: np.random.Generator) -> list[NDArray]:
         """``n`` geometric candidates (no IK), each a ``T_base_cam``; may return fewer (elevation)."""
@@ -183,7 +215,10 @@ class CandidateGenerator:
             sampled += n
             rejected += n - len(poses)
             for T in poses:
-                res = self.ik.solve(T, qpos)
+                if self.out_of_reach(T):
+                    rejected += 1
+                    continue
+                res = self.ik.solve(T, qpos, stall_window=cfg.ik_stall_window)
                 if res.feasible:
                     found.append(Candidate(T, res.q, res))
                     if len(found) == cfg.M:
@@ -191,6 +226,17 @@ class CandidateGenerator:
                 else:
                     infeasible += 1
         return CandidateSet(found, sampled, rejected, infeasible, (time.perf_counter() - t0) * 1e3)
+
+
+def _shoulder_in_base(ik: CameraIK) -> NDArray[np.float64]:
+    """The sensing arm's shoulder (the origin of ``link2``, on joint 2's axis) in its base frame."""
+    wc = ik.wc
+    body = mujoco.mj_name2id(wc.model, mujoco.mjtObj.mjOBJ_BODY, SENSING + "link2")
+    if body < 0:
+        raise ValueError(f"the workcell has no body {SENSING + 'link2'!r}: G needs the sensing arm's shoulder")
+    d = wc.make_data()
+    mujoco.mj_kinematics(wc.model, d)
+    return (invert(wc.T_world_base("sensing")) @ np.r_[d.xpos[body], 1.0])[:3]
 
 
 def view_angle_deg(T_a: NDArray, T_b: NDArray) -> float:

@@ -158,11 +158,16 @@ class ArmIK:
         T[:3, 3] = d.site_xpos[self._site]
         return T
 
-    def solve(self, T_base_cam: NDArray[np.float64], qpos_start: NDArray[np.float64]) -> IKResult:
+    def solve(self, T_base_cam: NDArray[np.float64], qpos_start: NDArray[np.float64],
+              stall_window: int | None = None) -> IKResult:
         """Solve for the site pose ``T_base_cam`` (base frame), from the full ``qpos_start``.
 
         Other DoFs (the other arm, fingers, object) stay exactly at their ``qpos_start`` values.
+        ``stall_window`` overrides :attr:`IKConfig.stall_window` for this solve (a screening
+        solve that gives up sooner on an unreachable target).
         """
+        if stall_window is not None and stall_window < 1:
+            raise ValueError(f"stall_window must be >= 1 iteration, got {stall_window}")
         t0 = time.perf_counter()
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         if T_base_cam.shape != (4, 4) or not np.all(np.isfinite(T_base_cam)):
@@ -176,11 +181,11 @@ class ArmIK:
         self._frame.set_target(mink.SE3.from_matrix(T_world_target))
         q0 = np.asarray(qpos_start, dtype=float).copy()
         self._posture.set_target(q0)
-        res = self._run(q0, T_world_target, self._limits_basic)
+        res = self._run(q0, T_world_target, self._limits_basic, stall_window=stall_window)
         if res.reason == "collision":
             # Re-solve from the start with collision avoidance active in the QP.
             res2 = self._run(q0, T_world_target, self._limits_basic + [self._collision_limit],
-                             self.config.max_iterations_collision)
+                             self.config.max_iterations_collision, stall_window=stall_window)
             res2.iterations += res.iterations
             res = res2
         res.time_ms = (time.perf_counter() - t0) * 1e3
@@ -255,7 +260,7 @@ class ArmIK:
         return limit
 
     def _run(self, q0, T_world_target, limits, max_iterations: int | None = None, dt: float | None = None,
-             stall: bool = True) -> IKResult:
+             stall: bool = True, stall_window: int | None = None) -> IKResult:
         cfg = self.config
         dt = cfg.dt if dt is None else dt
         conf = self.configuration
@@ -287,7 +292,7 @@ class ArmIK:
             history.append(err)
             # Stalled: the best error of the last window is no better than the best before it
             # (robust to oscillation near a constraint).
-            W = cfg.stall_window
+            W = cfg.stall_window if stall_window is None else stall_window
             if stall and len(history) > W:
                 best_recent, best_before = min(history[-W:]), min(history[:-W])
                 if best_before - best_recent < max(cfg.stall_improvement, cfg.stall_relative * best_recent):

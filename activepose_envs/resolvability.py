@@ -192,18 +192,41 @@ def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: N
     at the first symmetry it cannot tell apart."""
     f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
     z0 = f0.depth
-    coeff = float(depth_rms_error_m(1.0))
     need = max(config.min_pixels, config.min_fraction * max(int(m0.sum()), 1))
     worst = np.iinfo(np.int64).max
     for Sk in symmetries:
         f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
-        z = np.maximum(z0, f1.depth)
-        tol = np.maximum(config.depth_tol_m, config.tol_sigmas * coeff * z ** 2)
-        n = int(((np.abs(z0 - f1.depth) > tol) & (m0 | m1)).sum())
+        n = differing_pixels(z0, m0, f1.depth, m1, config)
         worst = min(worst, n)
         if n < need:
             return False, worst
     return True, worst
+
+
+def differing_pixels(z0: NDArray, m0: NDArray, z1: NDArray, m1: NDArray,
+                     config: ResolvabilityConfig = ResolvabilityConfig()) -> int:
+    """The twin rule's count: pixels of either mask where two noise-free depth images of the same
+    view differ by more than ``max(depth_tol_m, tol_sigmas * sigma_z(z))`` (the D435 axial noise)."""
+    z = np.maximum(z0, z1)
+    tol = np.maximum(config.depth_tol_m, config.tol_sigmas * float(depth_rms_error_m(1.0)) * z ** 2)
+    return int(((np.abs(z0 - z1) > tol) & (m0 | m1)).sum())
+
+
+def separable_pairs(depths: NDArray, masks: NDArray, config: ResolvabilityConfig = ResolvabilityConfig()
+                    ) -> NDArray[np.bool_]:
+    """``(k, k)``: which of ``k`` poses one view tells apart by the twin rule, from their noise-free
+    depth images ``(k, H, W)`` and masks of that view: ``[a, b]`` when they differ on at least
+    ``max(min_pixels, min_fraction * mask of a)`` pixels (the diagonal is False)."""
+    k = len(depths)
+    out = np.zeros((k, k), dtype=bool)
+    for a in range(k):
+        need = max(config.min_pixels, config.min_fraction * max(int(masks[a].sum()), 1))
+        for b in range(a + 1, k):
+            n = differing_pixels(depths[a], masks[a], depths[b], masks[b], config)
+            need_b = max(config.min_pixels, config.min_fraction * max(int(masks[b].sum()), 1))
+            out[a, b] = n >= need
+            out[b, a] = n >= need_b
+    return out
 
 
 def some_view_resolves(scene, cameras: list[NDArray], T_base_obj: NDArray, T_base_table: NDArray,
@@ -289,5 +312,5 @@ def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_re
     return False, n
 
 
-__all__ = ["ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
+__all__ = ["differing_pixels", "separable_pairs", "ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
            "near_symmetries", "part_symmetries", "rest_resolvability", "some_view_resolves", "view_resolves"]

@@ -200,7 +200,9 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: stand). 7: the posterior agent checks the joint path of a candidate in its own model (the env
 #: executes that path and stops where the arm is blocked) and reports every move as unresolved.
 #: 8: the default agent's G samples the whole hemisphere (``candidate_sampling="hemisphere"``).
-METHOD_VERSIONS: dict[str, int] = {"activepose": 8, "activepose_posterior_nbv": 7, "activepose_cone": 8}
+#: 9: the default agent refines its posterior before it stops (``refine_before_stop``) and its G
+#: screens poses out of reach (``candidate_screening``).
+METHOD_VERSIONS: dict[str, int] = {"activepose": 9, "activepose_posterior_nbv": 7, "activepose_cone": 9}
 
 
 def version_of(method: str) -> int:
@@ -313,7 +315,9 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
                    methods: tuple[str, ...] = ("activepose", "activepose_paper")) -> list[dict]:
     """Table IV components on ``n`` ambiguous first views per object and method (this process,
     no memo). The NBV cycle is the decision, the move and the new view's estimate (with the
-    posterior update where the agent keeps one), end to end."""
+    posterior update where the agent keeps one), end to end: one estimate per cycle (the first
+    view's estimate is the previous cycle's, so it is left out of the decision). ``refine``: the
+    posterior's search before a stop, on the new views where the agent stopped."""
     import gymnasium as gym
 
     import activepose_envs  # noqa: F401
@@ -347,10 +351,14 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
                 t2 = time.perf_counter()
                 agent.act(obs)  # the new view: estimate, assess, posterior update (then its own decision)
                 tm = agent.trace.views[-1].timings_ms
-                new_view_ms = sum(tm.get(k, 0.0) for k in ("estimate", "assess", "posterior"))
+                view_keys = ("estimate", "assess", "posterior")
+                first_view_ms = sum(v.timings_ms.get(k, 0.0) for k in view_keys)
+                new_view_ms = sum(tm.get(k, 0.0) for k in view_keys)
                 rec["arm_motion_step"].append((t2 - t1) * 1e3)
                 rec["sim_motion_s"].append(float(info.get("motion", {}).get("duration_s", float("nan"))))
-                rec["nbv_cycle"].append((t2 - t0) * 1e3 + new_view_ms)
+                rec["nbv_cycle"].append((t2 - t0) * 1e3 - first_view_ms + new_view_ms)
+                if "refine" in tm:
+                    rec["refine"].append(tm["refine"])
             agent.close()
             rows.append({"object": object_label(obj), "method": method, "n": len(rec["nbv_evaluation"]),
                          **{k: float(np.nanmedian(v)) if v and not np.all(np.isnan(v)) else float("nan")
@@ -535,7 +543,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
     if timing:
-        keys = list(TIMING_KEYS) + ["arm_motion_step", "sim_motion_s", "nbv_cycle"]
+        keys = list(TIMING_KEYS) + ["arm_motion_step", "sim_motion_s", "nbv_cycle", "refine"]
         text += ("\n## Table IV: runtime (medians, ms; this machine, 2 cores; `--timing` views of the high-entropy "
                  "placement)\n\nestimate = estimator on one 640x480 view; assess = one assessor call (1 crop); "
                  "posterior = the episode posterior's update with the view; candidates = G with IK; "
@@ -544,7 +552,9 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
                  "to 3 hypotheses, every hypothesis scored on each); imagined_assess = the assessor on the "
                  "imagined crops; nbv_evaluation = all candidates scored; arm_motion_step = env.step of the move "
                  "(IK + simulated min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; "
-                 "nbv_cycle = decision + move + the new view's estimate (and posterior update), end to end.\n\n"
+                 "nbv_cycle = decision + move + the new view's estimate (and posterior update), end to end, one "
+                 "estimate per cycle (the current view's estimate belongs to the previous cycle); refine = the posterior's local search before a stop, where the "
+                 "new view stopped (not part of a cycle that moves).\n\n"
                  + timing_prov + "\n\n")
         text += "| object | method | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 3) + "\n"
         for r in timing:

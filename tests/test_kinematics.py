@@ -151,6 +151,45 @@ def test_hemisphere_candidates_cover_low_side_views_the_cone_misses(box_workcell
         CandidateConfig(sampling="sphere")
 
 
+def test_screening_skips_out_of_reach_poses_without_losing_a_feasible_one(box_workcell, ik):
+    """CandidateConfig(**SCREENING) (the default agent's G) rejects cameras beyond the arm's reach
+    before IK; none of the poses it rejects is one the IK reaches, and the screened G returns the
+    same candidates as the unscreened one."""
+    from activepose_envs.candidates import SCREENING
+
+    wc = box_workcell
+    data = wc.make_data()
+    T_base_world = invert(wc.T_world_base("sensing"))
+    p_w = data.xpos[wc.ids.object_body].copy()
+    start = ik.solve(T_base_world @ look_at(p_w + np.array([-0.1, 0.05, 0.33]), p_w), data.qpos)
+    assert start.feasible
+    q = data.qpos.copy()
+    q[wc.ids.sensing_qpos] = start.q
+    T_cur = ik.camera_pose(q)
+    p_b = (T_base_world @ np.r_[p_w, 1])[:3]
+    plain = CandidateGenerator(ik, CandidateConfig(sampling="hemisphere"))
+    screened = CandidateGenerator(ik, CandidateConfig(sampling="hemisphere", **SCREENING))
+    # the shoulder is on joint 2's axis, 0.333 m above the base
+    assert np.allclose(screened.shoulder_base, [0.0, 0.0, 0.333], atol=1e-6)
+    poses = plain.sample_poses(T_cur, p_b, 48, np.random.default_rng(5))
+    rejected = [T for T in poses if screened.out_of_reach(T)]
+    assert rejected  # the hemisphere's far side is out of reach
+    assert not any(ik.solve(T, q).feasible for T in rejected)
+    a = plain.generate(T_cur, p_b, q, np.random.default_rng(3))
+    b = screened.generate(T_cur, p_b, q, np.random.default_rng(3))
+    assert len(b.candidates) == len(a.candidates) > 0
+    assert all(np.allclose(x.T_base_cam, y.T_base_cam) and np.allclose(x.q, y.q)
+               for x, y in zip(a.candidates, b.candidates))
+    assert b.n_rejected_geometry > a.n_rejected_geometry
+    assert not plain.out_of_reach(poses[0])  # no screening: nothing is out of reach
+    with pytest.raises(ValueError, match="max_reach"):
+        CandidateConfig(max_reach=0.0)
+    with pytest.raises(ValueError, match="ik_stall_window"):
+        CandidateConfig(ik_stall_window=0)
+    with pytest.raises(ValueError, match="stall_window"):
+        ik.solve(T_cur, q, stall_window=0)
+
+
 def test_trajectory_following_reaches_goal_without_contact(box_workcell, ik):
     wc = box_workcell
     data = wc.make_data()

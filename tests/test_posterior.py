@@ -92,7 +92,8 @@ def test_posterior_entropy_falls_when_a_resolving_view_is_added(part_setup):
 
 
 @pytest.mark.parametrize("part_setup", ["keyed_shaft"], indirect=True)
-def test_candidate_scoring_prefers_a_view_that_separates_two_hypotheses(part_setup):
+@pytest.mark.parametrize("model", ["score", "twin"])
+def test_candidate_scoring_prefers_a_view_that_separates_two_hypotheses(part_setup, model):
     part, est, sampler = part_setup
     from activepose_envs.geometry import axis_angle_to_matrix, make_pose
     from activepose_envs.object_scene import ObjectScene
@@ -119,7 +120,7 @@ def test_candidate_scoring_prefers_a_view_that_separates_two_hypotheses(part_set
             v = sampler.at(0, YAW, 35.0, float(az), 0.4, np.random.default_rng(az))
             T_base_cam = invert(v.T_cam_table)
             separates, _ = view_resolves(scene, v.T_cam_obj, v.T_cam_table, S[None], D435_COLOR_640x480)
-            pred = post.predict(im, T_base_cam, k=2)
+            pred = post.predict(im, T_base_cam, k=2, model=model)
             assert pred.visible.all() and pred.truth_weights.sum() == pytest.approx(1.0)
             (sep if separates else not_sep).append(pred.entropy)
     finally:
@@ -127,6 +128,12 @@ def test_candidate_scoring_prefers_a_view_that_separates_two_hypotheses(part_set
         scene.close()
     assert sep and not_sep, (sep, not_sep)
     assert max(sep) < min(not_sep), (sep, not_sep)
+    if model == "twin":  # the geometry decides outright: separated -> certain, not -> as unsure as before
+        assert max(sep) == 0.0 and min(not_sep) > 0.8
+    with pytest.raises(ValueError, match="model"):
+        post.predict(im, T_base_cam, k=2, model="vote")
+    with pytest.raises(ValueError, match="truths"):
+        post.predict(im, T_base_cam, k=2, truths="max")
 
 
 def test_score_poses_reproduces_the_estimators_own_scores(part_setup):
@@ -153,3 +160,44 @@ def test_posterior_config_and_estimator_checks():
 
     with pytest.raises(TypeError, match="score_poses"):
         PosePosterior(NoScoring(), 0.1)
+
+
+@pytest.mark.parametrize("part_setup", ["bolt_plate"], indirect=True)
+def test_refine_climbs_a_hypothesis_a_few_degrees_off_onto_the_pose_the_view_shows(part_setup):
+    from activepose_envs.geometry import axis_angle_to_matrix
+    from activepose_envs.perception.protocol import PoseHypotheses
+
+    part, est, sampler = part_setup
+    v = sampler.at(0, YAW, 45.0, 135.0, 0.4, np.random.default_rng(0))
+    T_base_cam = invert(v.T_cam_table)
+    T_true = T_base_cam @ v.T_cam_obj
+    # The only hypothesis: tilted 6 deg about the plate's x axis and 3 mm off. With the
+    # posterior's ICP polish off, only the local search can bring it back.
+    T = v.T_cam_obj.copy()
+    T[:3, :3] = T[:3, :3] @ axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.radians(6.0))
+    T[:3, 3] += [0.003, 0.0, 0.0]
+    post = PosePosterior(est, float(np.linalg.norm(part.mesh.extents)), PosteriorConfig(polish_iters=0),
+                         centre=part.mesh.bounds.mean(axis=0))
+    post.add_view(v.obs, T_base_cam, PoseHypotheses(T[None], np.ones(1), est.score_poses(v.obs, T[None])))
+    before_t, before_r = pose_error(post.best, T_true)
+    score_before = post.total_scores.max()
+    assert before_r > 5.0 and before_t > 0.0025
+    assert post.refine() == 1
+    after_t, after_r = pose_error(post.best, T_true)
+    assert after_r < 1.5 and after_t < 0.001
+    assert post.total_scores.max() > score_before
+    # nothing left to climb: a second search moves nothing
+    assert post.refine() == 0
+
+
+def test_refine_settings_are_checked_and_an_empty_posterior_is_left_alone():
+    with pytest.raises(ValueError, match="refine_hypotheses"):
+        PosteriorConfig(refine_levels=0)
+    with pytest.raises(ValueError, match="refine_rot_deg"):
+        PosteriorConfig(refine_trans=0.0)
+
+    class Scores:
+        def score_poses(self, obs, poses):  # pragma: no cover - never called without views
+            raise AssertionError
+
+    assert PosePosterior(Scores(), 0.1).refine() == 0

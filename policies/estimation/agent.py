@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.camera import CameraIntrinsics
-from activepose_envs.candidates import SAMPLINGS, CandidateConfig, CandidateGenerator
+from activepose_envs.candidates import SAMPLINGS, SCREENING, CandidateConfig, CandidateGenerator
 from activepose_envs.geometry import invert, matrix_to_quat_wxyz, pose_error, pose_to_vec9
 from activepose_envs.kinematics import CameraIK, IKConfig
 from activepose_envs.objects import Part, resolve_object
@@ -107,7 +107,9 @@ class ActivePoseConfig:
     cast in the agent's model, counts as unseen; 1: no check), ``check_path`` (a candidate whose
     straight joint path from the current configuration hits something in the agent's model
     counts as unseen: the env executes that path and stops where the arm is blocked),
-    ``posterior``: the posterior's settings. ``candidate_sampling``: where G draws its ``M``
+    ``refine_before_stop`` (with ``memory``: before stopping, the posterior's heaviest hypotheses
+    get a score-guided local search on every view, :meth:`PosePosterior.refine`, and the stop rule
+    is checked again on the refined posterior), ``posterior``: the posterior's settings. ``candidate_sampling``: where G draws its ``M``
     candidates, ``"hemisphere"`` (default: the whole hemisphere above the table, so the low side
     views that show a feature near the table are among them) or ``"cone"`` (the paper's 50-degree
     cone around the current view; :meth:`paper`).
@@ -129,18 +131,24 @@ class ActivePoseConfig:
     posterior_nbv: bool = True
     posterior_stop: bool = True
     nbv_hypotheses: int = 3
+    nbv_truths: str = "posterior"
+    nbv_model: str = "score"
     stop_posterior_entropy: float = 0.15
     stop_confident_entropy: float | None = 0.05
     lost_view_deg: float = 15.0
     max_occluded: float = 0.5
     check_path: bool = True
+    refine_before_stop: bool = True
     posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     #: how G samples its M candidates when ``candidates`` is None: "hemisphere" (the whole reachable
     #: hemisphere above the table: low side views of a feature near the table are among them) or
     #: "cone" (the paper's local cone around the current view); see :class:`CandidateConfig`
     candidate_sampling: str = "hemisphere"
-    candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M, sampling=candidate_sampling)
+    #: G skips poses out of the arm's reach before IK and gives up stalled solves sooner
+    #: (:data:`~activepose_envs.candidates.SCREENING`; off in :meth:`paper`)
+    candidate_screening: bool = True
+    candidates: CandidateConfig | None = None  # None: CandidateConfig(M=M, sampling=candidate_sampling[, SCREENING])
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.tau <= 1.0:
@@ -153,6 +161,10 @@ class ActivePoseConfig:
             raise ValueError(f"need K_u, K_a >= 1 and K >= K_u + K_a, got K={self.K}, K_u={self.K_u}, K_a={self.K_a}")
         if self.nbv_hypotheses < 1:
             raise ValueError(f"nbv_hypotheses must be >= 1, got {self.nbv_hypotheses}")
+        if self.nbv_truths not in ("posterior", "uniform"):
+            raise ValueError(f"nbv_truths must be 'posterior' or 'uniform', got {self.nbv_truths!r}")
+        if self.nbv_model not in ("score", "twin"):
+            raise ValueError(f"nbv_model must be 'score' or 'twin', got {self.nbv_model!r}")
         if not 0.0 <= self.max_occluded <= 1.0:
             raise ValueError(f"max_occluded must be in [0, 1], got {self.max_occluded}")
         if self.candidate_sampling not in SAMPLINGS:
@@ -167,7 +179,8 @@ class ActivePoseConfig:
         imagined view's own entropy and ``p_amb``, stop on ``p_amb < tau``, no lost-view or
         occlusion handling. ``overrides`` set other fields (e.g. ``lam``)."""
         base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
-                    check_path=False, candidate_sampling="cone")
+                    check_path=False, candidate_sampling="cone", refine_before_stop=False,
+                    candidate_screening=False)
         base.update(overrides)
         return cls(**base)
 
@@ -285,8 +298,8 @@ class NBVAgent:
         self._data = self.workcell.make_data()
         mujoco.mj_resetDataKeyframe(self.workcell.model, self._data, self.workcell.ids.key_home)
         self.ik = CameraIK(self.workcell, ik_config or IKConfig())
-        self.generator = CandidateGenerator(self.ik, config.candidates
-                                            or CandidateConfig(M=config.M, sampling=config.candidate_sampling))
+        self.generator = CandidateGenerator(self.ik, config.candidates or CandidateConfig(
+            M=config.M, sampling=config.candidate_sampling, **(SCREENING if config.candidate_screening else {})))
         self.T_world_base = self.workcell.T_world_base("sensing")
         self.T_base_world = invert(self.T_world_base)
         self._centre = np.r_[self.part.mesh.bounds.mean(axis=0), 1.0]
@@ -297,7 +310,8 @@ class NBVAgent:
         self._pending: list[int] = []  # remaining candidates, best first, for a refused move
         self._last_valid: NDArray | None = None
         diameter = float(np.linalg.norm(self.part.mesh.extents))
-        self.posterior = PosePosterior(self.estimator, diameter, config.posterior) if config.uses_posterior else None
+        self.posterior = PosePosterior(self.estimator, diameter, config.posterior,
+                                       centre=self._centre[:3]) if config.uses_posterior else None
         self._lost_dirs: list[NDArray] = []  # base-frame directions (part -> camera) that lost the part
         self._visibility = None  # VisibilityModel in the agent's workcell (built on first use)
         self._vis_data = self.workcell.make_data()
@@ -469,7 +483,7 @@ class NBVAgent:
         budget_left = min(int(np.asarray(obs.get("nbv_remaining", cfg.L))), self.max_moves - self.trace.moves)
         if rec.T_base_obj is None and self._last_valid is None:
             rec.decision = "stop:no_estimate"
-        elif self._unambiguous(rec, T_obj is not None):
+        elif self._unambiguous(rec, T_obj is not None) and not self._refuted_on_refine(rec, T_obj is not None):
             rec.decision = "stop:unambiguous"
         elif budget_left <= 0:
             rec.decision = "stop:budget"
@@ -501,6 +515,23 @@ class NBVAgent:
         rec.chosen = int(order[0])
         self._pending = [int(i) for i in order[1:]]
         return rec
+
+    def _refuted_on_refine(self, rec: ViewRecord, view_valid: bool) -> bool:
+        """``refine_before_stop``: before it stops, the posterior's heaviest hypotheses get a
+        local search on every view (:meth:`PosePosterior.refine`); whether the stop rule still
+        holds on the refined posterior (``rec`` is updated to it)."""
+        post = self.posterior
+        if not (self.config.refine_before_stop and self.config.memory and post is not None and post.valid):
+            return False
+        t0 = time.perf_counter()
+        moved = post.refine()
+        rec.timings_ms["refine"] = (time.perf_counter() - t0) * 1e3
+        if not moved:
+            return False
+        rec.posterior = post.hypotheses_in(rec.T_base_cam)
+        rec.T_base_obj, rec.entropy = post.best, post.entropy
+        self._last_valid = rec.T_base_obj
+        return not self._unambiguous(rec, view_valid)
 
     def _unambiguous(self, rec: ViewRecord, view_valid: bool) -> bool:
         """The stop rule (Alg. 1's ``p_amb < tau``; with ``posterior_stop`` the posterior's, see
@@ -593,7 +624,8 @@ class NBVAgent:
                 unseen.append(why or f"occluded {occ:.2f}")
                 continue
             unseen.append("")
-            preds.append(post.predict(im, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight))
+            preds.append(post.predict(im, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight,
+                                      cfg.nbv_truths, cfg.nbv_model))
         t1 = time.perf_counter()
         crops, owners = [], []
         for j, pr in enumerate(preds):

@@ -125,6 +125,29 @@ class RobotImagination:
         crop = object_crop(frame.rgb, mask, CROP_SIZE)
         return ImaginedView(obs, crop, win, n, (time.perf_counter() - t0) * 1e3)
 
+    def depths(self, T_base_cam: NDArray, T_base_obj: NDArray) -> tuple[NDArray, NDArray] | None:
+        """Noise-free depth images and masks ``(k, h, w)`` of the part at each of the poses
+        ``T_base_obj`` ``(k, 4, 4)`` seen from ``T_base_cam``, all in one window (the union of the
+        poses' crop squares), so pixel ``(u, v)`` is the same ray in every image: what the twin
+        rule compares (:func:`~activepose_envs.resolvability.separable_pairs`). ``None`` when no
+        pose projects into the image."""
+        T_cam_base = invert(np.asarray(T_base_cam, dtype=float))
+        T_cam_obj = T_cam_base @ np.asarray(T_base_obj, dtype=float)
+        wins = [w for w in (self.window_for(T) for T in T_cam_obj) if w is not None]
+        if not wins:
+            return None
+        u0, v0 = min(w[0] for w in wins), min(w[1] for w in wins)
+        u1, v1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
+        K = self.intrinsics
+        Kw = CameraIntrinsics(u1 - u0, v1 - v0, K.fx, K.fy, K.cx - u0, K.cy - v0)
+        T_cam_table = T_cam_base @ self.T_base_world
+        zs, ms = [], []
+        for T in T_cam_obj:
+            frame, mask = self._scene.render(T, Kw, T_cam_table=T_cam_table, rgb=False)
+            zs.append(frame.depth)
+            ms.append(mask)
+        return np.stack(zs), np.stack(ms)
+
     def close(self) -> None:
         self._scene.close()
 

@@ -31,6 +31,16 @@ saw the part's feature.  :class:`PosePosterior` keeps every view instead:
 A view without a valid estimate (the part out of view or hidden) adds no evidence: the
 posterior keeps what it had.
 
+:meth:`PosePosterior.refine` is a score-guided local search of the heaviest hypotheses on the
+combined score of every view: each is perturbed by +-``refine_rot_deg`` about its own axes and
++-``refine_trans`` along the base axes, the best of the perturbations kept, at steps halved per
+level.  The estimator's hypotheses come from a finite grid of rotations, and ICP does not move
+a pose whose depth residual is flat (a thin part seen edge-on): on four of the L-bracket's
+confident-wrong first views the true pose scored 0.876-0.903 after a polish but the hypothesis
+nearest it, 1.7-5.3 degrees off, only 0.78-0.81, below the wrong top-1's 0.82-0.85; the search
+climbs it to the truth's score, so the posterior sees the tie it is in.  The agent runs it before
+it stops (``ActivePoseConfig.refine_before_stop``), not on every view.
+
 :meth:`PosePosterior.predict` is the look-ahead the NBV agent ranks candidates with: under each
 of the top hypotheses taken as the truth, the part is imagined from the candidate
 (:class:`~policies.estimation.imagination.RobotImagination`), every hypothesis is scored on
@@ -46,7 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.geometry import invert
+from activepose_envs.geometry import axis_angle_to_matrix, invert
 from activepose_envs.perception.hypotheses import cluster, softmax_weights
 from activepose_envs.perception.protocol import Observation, PoseEstimator, PoseHypotheses, normalized_entropy
 
@@ -70,6 +80,13 @@ class PosteriorConfig:
     cluster_trans_frac: float = 0.1
     combine: str = "mean"
     predict_cells: int | None = 128
+    #: :meth:`PosePosterior.refine`: hypotheses searched, first rotation / translation steps
+    #: (degrees / metres), levels (the steps halve per level), rounds per level
+    refine_hypotheses: int = 6
+    refine_rot_deg: float = 6.0
+    refine_trans: float = 0.003
+    refine_levels: int = 3
+    refine_rounds: int = 2
 
     def __post_init__(self) -> None:
         if self.combine not in ("mean", "sum"):
@@ -80,6 +97,12 @@ class PosteriorConfig:
             raise ValueError(f"temperature must be > 0 (or None for the estimator's), got {self.temperature}")
         if self.polish_iters < 0:
             raise ValueError(f"polish_iters must be >= 0, got {self.polish_iters}")
+        if self.refine_hypotheses < 1 or self.refine_levels < 1 or self.refine_rounds < 1:
+            raise ValueError("refine_hypotheses, refine_levels and refine_rounds must be >= 1, got "
+                             f"{self.refine_hypotheses}, {self.refine_levels}, {self.refine_rounds}")
+        if not (self.refine_rot_deg > 0 and self.refine_trans > 0):
+            raise ValueError(f"refine_rot_deg and refine_trans must be > 0, got {self.refine_rot_deg}, "
+                             f"{self.refine_trans}")
 
 
 @dataclass
@@ -108,9 +131,13 @@ class PosePosterior:
         estimator: any :class:`PoseEstimator` (it must implement ``score_poses``).
         diameter: the part's diameter in metres (the merge distance scales with it).
         config: :class:`PosteriorConfig`.
+        centre: the point of the part (its own frame, metres) :meth:`refine` rotates about
+            (default the origin; the agent passes the mesh's bounding-box centre, so a rotation
+            step does not also shift a long part sideways).
     """
 
-    def __init__(self, estimator: PoseEstimator, diameter: float, config: PosteriorConfig = PosteriorConfig()):
+    def __init__(self, estimator: PoseEstimator, diameter: float, config: PosteriorConfig = PosteriorConfig(),
+                 centre: NDArray | None = None):
         if not hasattr(estimator, "score_poses"):
             raise TypeError(f"{type(estimator).__name__} has no score_poses(obs, poses); the posterior needs an "
                             "estimator that scores given poses (see activepose_envs.perception.protocol)")
@@ -118,6 +145,10 @@ class PosePosterior:
             raise ValueError(f"diameter must be > 0 metres, got {diameter}")
         self.estimator = estimator
         self.diameter = float(diameter)
+        c = np.zeros(3) if centre is None else np.asarray(centre, dtype=float).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"centre must be a finite 3-vector in the part's frame, got {centre!r}")
+        self.centre = c
         self.config = config
         est_cfg = getattr(estimator, "config", None)
         self.temperature = float(config.temperature if config.temperature is not None
@@ -217,22 +248,75 @@ class PosePosterior:
             self.n_lost += 1  # the view lost the part: no evidence, nothing changes
             return False
         poses = np.concatenate([self.poses, new]) if len(new) else self.poses.copy()
-        views = self.views + [view]
-        # Each view polishes every hypothesis (kept where it fits that view better), so poses
-        # estimated on different views converge onto the pose all of them agree on; then every
-        # hypothesis is scored on every view by the best fit within its basin (profile likelihood).
-        for v in views:
-            _, poses = self._score_on(v, poses, polish=True, return_poses=True)
-        S = np.column_stack([self._score_on(v, poses, polish=True) for v in views])
-        total = self._combine(S)
-        keep = cluster(poses, total, self.config.cluster_rot_deg, self.config.cluster_trans_frac * self.diameter,
-                       self.config.max_hypotheses)
-        self.poses, self.scores = poses[keep].copy(), S[keep].copy()
         self.views.append(view)
+        S = self._absorb(poses)
         if np.all(np.isnan(S[:, -1])):
             self.n_lost += 1
             return False
         return True
+
+    def _absorb(self, poses: NDArray) -> NDArray:
+        """Make ``poses`` the hypotheses: polished and scored on every view, merged, the best
+        ``max_hypotheses`` kept; returns the unmerged score matrix."""
+        # Each view polishes every hypothesis (kept where it fits that view better), so poses
+        # estimated on different views converge onto the pose all of them agree on; then every
+        # hypothesis is scored on every view by the best fit within its basin (profile likelihood).
+        for v in self.views:
+            _, poses = self._score_on(v, poses, polish=True, return_poses=True)
+        S = np.column_stack([self._score_on(v, poses, polish=True) for v in self.views])
+        total = self._combine(S)
+        keep = cluster(poses, total, self.config.cluster_rot_deg, self.config.cluster_trans_frac * self.diameter,
+                       self.config.max_hypotheses)
+        self.poses, self.scores = poses[keep].copy(), S[keep].copy()
+        return S
+
+    def refine(self) -> int:
+        """Score-guided local search of the ``refine_hypotheses`` heaviest hypotheses on every
+        view (module docstring); the refined poses join the set as in :meth:`add_view`.
+        Returns how many of them moved."""
+        if not self.valid or not self.views:
+            return 0
+        cfg = self.config
+        idx, _ = self.top(cfg.refine_hypotheses)
+        P = self.poses[idx].copy()
+        current = self._mean_score(P)
+        if np.all(np.isnan(current)):
+            return 0
+        axes = np.vstack([np.eye(3), -np.eye(3)])
+        moved = np.zeros(len(P), dtype=bool)
+        c = self.centre
+        for level in range(cfg.refine_levels):
+            # rotations about the part's own axes through its centre: T @ [R, c - R c]
+            rots = []
+            for a in axes:
+                D = np.eye(4)
+                D[:3, :3] = axis_angle_to_matrix(a, np.radians(cfg.refine_rot_deg) / 2 ** level)
+                D[:3, 3] = c - D[:3, :3] @ c
+                rots.append(D)
+            steps = axes * (cfg.refine_trans / 2 ** level)
+            for _ in range(cfg.refine_rounds):
+                C = np.repeat(P[:, None], 1 + len(rots) + len(steps), axis=1)  # (k, 13, 4, 4)
+                for j, D in enumerate(rots):
+                    C[:, 1 + j] = P @ D
+                for j, d in enumerate(steps):
+                    C[:, 1 + len(rots) + j, :3, 3] += d
+                sc = self._mean_score(C.reshape(-1, 4, 4)).reshape(len(P), -1)
+                sc[:, 0] = current
+                best = np.nanargmax(np.where(np.isnan(sc), -np.inf, sc), axis=1)
+                moved |= best > 0
+                P, current = C[np.arange(len(P)), best], sc[np.arange(len(P)), best]
+        if not moved.any():
+            return 0
+        self._absorb(np.concatenate([self.poses, P[moved]]))
+        return int(moved.sum())
+
+    def _mean_score(self, P: NDArray) -> NDArray[np.float64]:
+        """The combined score (``combine``) of base-frame poses over every view, unpolished."""
+        S = np.column_stack([self._score_on(v, P, polish=False) for v in self.views])
+        out = np.full(len(P), np.nan)
+        ok = ~np.all(np.isnan(S), axis=1)
+        out[ok] = self._combine(S[ok])
+        return out
 
     # ------------------------------------------------------------------ look-ahead
     def weights_after(self, scores: NDArray) -> NDArray[np.float64]:
@@ -241,25 +325,37 @@ class PosePosterior:
         S = np.hstack([self.scores, s]) if self.scores.size else s
         return softmax_weights(self._combine(S), self.temperature)
 
-    def predict(self, imagination, T_base_cam: NDArray, k: int = 3, min_ratio: float = 0.1) -> Prediction:
+    def predict(self, imagination, T_base_cam: NDArray, k: int = 3, min_ratio: float = 0.1,
+                truths: str = "posterior", model: str = "score") -> Prediction:
         """Expected posterior entropy after a view from ``T_base_cam`` (module docstring).
 
         ``imagination``: a :class:`~policies.estimation.imagination.RobotImagination` (the part
         rendered at a ``T_base_obj`` from a ``T_base_cam``).  Under each of the ``k`` heaviest
         hypotheses (weight >= ``min_ratio`` x the best) taken as the truth, the view is imagined
         and the posterior it would give is formed; a truth under which the part would not be
-        seen counts as entropy 1."""
+        seen counts as entropy 1. ``truths``: the assumed truths weighted by the posterior
+        (``"posterior"``) or equally (``"uniform"``). ``model``: ``"score"`` scores every
+        hypothesis on the (noisy) imagined view; ``"twin"`` rules out, under each truth, the
+        hypotheses the view tells apart from it by the twin rule (:meth:`_predict_twin`;
+        docs/experiments/estimation.md compares the two)."""
         if not self.valid:
             raise ValueError("predict needs a posterior with hypotheses")
+        if truths not in ("posterior", "uniform"):
+            raise ValueError(f"truths must be 'posterior' or 'uniform', got {truths!r}")
+        if model not in ("score", "twin"):
+            raise ValueError(f"model must be 'score' or 'twin', got {model!r}")
         idx, wt = self.top(k, min_ratio)
+        if truths == "uniform":
+            wt = np.full(len(idx), 1.0 / len(idx))
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         T_cam_base = invert(T_base_cam)
         H = np.ones(len(idx))
         vis = np.zeros(len(idx), dtype=bool)
-        views = []
+        views = [imagination.imagine(T_base_cam, self.poses[i]) for i in idx]
+        if model == "twin":
+            return self._predict_twin(imagination, T_base_cam, idx, wt, views)
         for n, i in enumerate(idx):
-            v = imagination.imagine(T_base_cam, self.poses[i])
-            views.append(v)
+            v = views[n]
             if not v.visible:
                 continue
             P = T_cam_base @ self.poses
@@ -273,6 +369,30 @@ class PosePosterior:
                 continue
             vis[n] = True
             H[n] = normalized_entropy(self.weights_after(s))
+        return Prediction(float(np.dot(wt, H)), H, wt, vis, views)
+
+    def _predict_twin(self, imagination, T_base_cam: NDArray, idx: NDArray, wt: NDArray, views: list) -> Prediction:
+        """``model="twin"``: the look-ahead by geometry. Under each assumed truth ``a`` the view
+        rules out every hypothesis it tells apart from ``a`` by the twin rule (noise-free depth
+        images of the two in one window differ beyond the D435 noise on enough pixels,
+        :func:`~activepose_envs.resolvability.separable_pairs`), and keeps the rest at their
+        weights; hypotheses outside the ``k`` assumed truths are kept. A score on one noisy
+        imagined render turns chance score gaps into confidence at the posterior's temperature;
+        the twin rule asks only what the geometry can show."""
+        from activepose_envs.resolvability import separable_pairs
+
+        vis = np.array([v.visible for v in views], dtype=bool)
+        H = np.ones(len(idx))
+        rendered = imagination.depths(T_base_cam, self.poses[idx])
+        if rendered is not None and vis.any():
+            sep = separable_pairs(*rendered)
+            w_all = self.weights
+            for n, a in enumerate(idx):
+                if not vis[n]:
+                    continue
+                w = w_all.copy()
+                w[idx[sep[n]]] = 0.0  # the hypotheses this view tells apart from truth a
+                H[n] = normalized_entropy(w / w.sum())
         return Prediction(float(np.dot(wt, H)), H, wt, vis, views)
 
 
