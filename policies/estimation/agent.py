@@ -26,7 +26,7 @@ Baselines (paper Sec. V) are the same loop with another selection rule
 (:mod:`~policies.estimation.baselines`).
 
 The default agent (``ActivePoseConfig()``) changes three things of Alg. 1, each switchable
-(``ActivePoseConfig.paper()`` turns all three off and is Alg. 1 exactly):
+(``ActivePoseConfig.paper()`` turns them off, with the ones below, and is Alg. 1 exactly):
 
 * ``memory``: a :class:`~policies.estimation.posterior.PosePosterior` over the whole episode
   (every real view's hypotheses join it, every hypothesis is scored on every real view); the
@@ -40,6 +40,13 @@ The default agent (``ActivePoseConfig()``) changes three things of Alg. 1, each 
   and the current view is judged unambiguous (``p_amb < tau``), or, once two or more views have
   given evidence, when the posterior is sure alone (``H_post < stop_confident_entropy``): the
   assessor judges one image, the posterior all of them.
+
+Two more, also off in :meth:`ActivePoseConfig.paper`: before it stops, the posterior's heaviest
+hypotheses get a score-guided local search on every view (``refine_before_stop``,
+:meth:`~policies.estimation.posterior.PosePosterior.refine`) and the stop rule is checked again:
+a hypothesis a few degrees off the truth that the estimator's grid and ICP left below a wrong
+one climbs to it, and the view is seen to be ambiguous; G screens poses out of the arm's reach
+before IK (``candidate_screening``, :data:`~activepose_envs.candidates.SCREENING`).
 
 A move after which the real view gives no valid estimate (the part left the image or is
 hidden) is a *lost move*: the posterior keeps what it had, the view's direction is barred for
