@@ -34,7 +34,6 @@ from __future__ import annotations
 import hashlib
 import json
 import pathlib
-import time
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -46,7 +45,7 @@ from scipy.spatial import cKDTree
 from .cache import cache_dir, load_or_build, write_atomic, write_npz
 from .camera import D435_COLOR_640x480, CameraIntrinsics
 from .depth_noise import depth_rms_error_m
-from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
+from .geometry import invert, look_at, make_pose
 from .objects import Part
 from .progress import progress_bar
 

@@ -95,8 +95,10 @@ def _setup(method_name: str, job: dict):
 #: keep their version 11 trials. 13: ``activepose`` is the default posterior agent (Alg. 1 is
 #: ``activepose_paper``); the Alg. 1-based methods keep their version 12 trials. 14: the default
 #: agent's G samples the whole hemisphere (``ActivePoseConfig.candidate_sampling``): ``activepose``
-#: is rerun; ``activepose_paper`` keeps its version 13 trials.
-RESULTS_VERSION = 14
+#: is rerun; ``activepose_paper`` keeps its version 13 trials. 15: the default agent refines its
+#: posterior before it stops and screens G's poses (``refine_before_stop``, ``candidate_screening``):
+#: ``activepose`` is rerun, the others keep their trials.
+RESULTS_VERSION = 15
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11,
                                    "random_nbv+pose_servo": 12, "activepose_stopH": 12, "activepose_cnn": 12,
