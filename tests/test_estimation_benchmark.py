@@ -76,8 +76,9 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     from benchmarks import assembly
 
     # 13: ActivePose is the posterior agent: only it reruns; the Alg. 1-based methods keep version 12;
-    # 14: its G samples the hemisphere: only it reruns, Alg. 1 keeps version 13
-    assert version_of("activepose") == ASM_V == 14 and version_of("activepose_paper") == 13
+    # 14: its G samples the hemisphere, 15: it refines before stopping and screens G: only it
+    # reruns, Alg. 1 keeps version 13
+    assert version_of("activepose") == ASM_V == 15 and version_of("activepose_paper") == 13
     assert version_of("random_nbv+pose_servo") == version_of("activepose_cnn") == version_of("activepose_stopH") == 12
     assert version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == 11 < ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
