@@ -115,10 +115,9 @@ def test_candidates_are_feasible_local_views(box_workcell, ik):
         assert view_angle_deg(T_cur, c.T_base_cam) > 1.0
 
 
-def test_hemisphere_candidates_cover_low_side_views_the_cone_misses(box_workcell, ik):
-    """sampling="hemisphere": every candidate is feasible, looks at the object from above the
-    table's min elevation, and they spread round the object, low side views included."""
-    wc = box_workcell
+def _camera_above_box(wc, ik):
+    """The sensing arm's camera on the box from above and aside: (full qpos, T_base_cam, the box's
+    position and the world frame in the base frame)."""
     data = wc.make_data()
     T_base_world = invert(wc.T_world_base("sensing"))
     p_w = data.xpos[wc.ids.object_body].copy()
@@ -126,8 +125,13 @@ def test_hemisphere_candidates_cover_low_side_views_the_cone_misses(box_workcell
     assert start.feasible
     q = data.qpos.copy()
     q[wc.ids.sensing_qpos] = start.q
-    T_cur = ik.camera_pose(q)
-    p_b = (T_base_world @ np.r_[p_w, 1])[:3]
+    return q, ik.camera_pose(q), (T_base_world @ np.r_[p_w, 1])[:3], T_base_world
+
+
+def test_hemisphere_candidates_cover_low_side_views_the_cone_misses(box_workcell, ik):
+    """sampling="hemisphere": every candidate is feasible, looks at the object from above the
+    table's min elevation, and they spread round the object, low side views included."""
+    q, T_cur, p_b, T_base_world = _camera_above_box(box_workcell, ik)
     up = T_base_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
     cone = CandidateGenerator(ik, CandidateConfig()).generate(T_cur, p_b, q, np.random.default_rng(3))
     cfg = CandidateConfig(sampling="hemisphere")
@@ -157,16 +161,7 @@ def test_screening_skips_out_of_reach_poses_without_losing_a_feasible_one(box_wo
     same candidates as the unscreened one."""
     from activepose_envs.candidates import SCREENING
 
-    wc = box_workcell
-    data = wc.make_data()
-    T_base_world = invert(wc.T_world_base("sensing"))
-    p_w = data.xpos[wc.ids.object_body].copy()
-    start = ik.solve(T_base_world @ look_at(p_w + np.array([-0.1, 0.05, 0.33]), p_w), data.qpos)
-    assert start.feasible
-    q = data.qpos.copy()
-    q[wc.ids.sensing_qpos] = start.q
-    T_cur = ik.camera_pose(q)
-    p_b = (T_base_world @ np.r_[p_w, 1])[:3]
+    q, T_cur, p_b, T_base_world = _camera_above_box(box_workcell, ik)
     plain = CandidateGenerator(ik, CandidateConfig(sampling="hemisphere"))
     screened = CandidateGenerator(ik, CandidateConfig(sampling="hemisphere", **SCREENING))
     # the shoulder is on joint 2's axis, 0.333 m above the base
