@@ -191,7 +191,7 @@ def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: N
     at the first symmetry it cannot tell apart."""
     f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
     z0 = f0.depth
-    need = max(config.min_pixels, config.min_fraction * max(int(m0.sum()), 1))
+    need = _pixels_needed(m0, config)
     worst = np.iinfo(np.int64).max
     for Sk in symmetries:
         f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
@@ -211,20 +211,23 @@ def differing_pixels(z0: NDArray, m0: NDArray, z1: NDArray, m1: NDArray,
     return int(((np.abs(z0 - z1) > tol) & (m0 | m1)).sum())
 
 
+def _pixels_needed(mask: NDArray, config: ResolvabilityConfig) -> float:
+    """The twin rule's threshold for a view whose part mask is ``mask``."""
+    return max(config.min_pixels, config.min_fraction * max(int(mask.sum()), 1))
+
+
 def separable_pairs(depths: NDArray, masks: NDArray, config: ResolvabilityConfig = ResolvabilityConfig()
                     ) -> NDArray[np.bool_]:
     """``(k, k)``: which of ``k`` poses one view tells apart by the twin rule, from their noise-free
     depth images ``(k, H, W)`` and masks of that view: ``[a, b]`` when they differ on at least
     ``max(min_pixels, min_fraction * mask of a)`` pixels (the diagonal is False)."""
     k = len(depths)
+    need = [_pixels_needed(m, config) for m in masks]
     out = np.zeros((k, k), dtype=bool)
     for a in range(k):
-        need = max(config.min_pixels, config.min_fraction * max(int(masks[a].sum()), 1))
         for b in range(a + 1, k):
             n = differing_pixels(depths[a], masks[a], depths[b], masks[b], config)
-            need_b = max(config.min_pixels, config.min_fraction * max(int(masks[b].sum()), 1))
-            out[a, b] = n >= need
-            out[b, a] = n >= need_b
+            out[a, b], out[b, a] = n >= need[a], n >= need[b]
     return out
 
 

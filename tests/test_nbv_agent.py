@@ -151,6 +151,18 @@ def test_config_rejects_bad_values():
     assert dataclasses.asdict(ActivePoseConfig())["M"] == 12
 
 
+def test_the_paper_agent_turns_every_change_off_whatever_config_it_is_given():
+    from policies.estimation.baselines import ACTIVEPOSE_VARIANTS
+
+    # make_agent("activepose_paper", config=...) keeps the given parameters (tau, lambda, ...) but
+    # is Alg. 1: no posterior, no refinement, the paper's cone G without screening
+    given = ActivePoseConfig(tau=0.4)
+    paper = ACTIVEPOSE_VARIANTS["activepose_paper"](given)
+    assert paper == ActivePoseConfig.paper(tau=0.4)
+    assert not (paper.memory or paper.refine_before_stop or paper.candidate_screening)
+    assert ACTIVEPOSE_VARIANTS["activepose_paper"](None) == ActivePoseConfig.paper()
+
+
 #: Decisions of Alg. 1 as the agent made them before the posterior agent existed (commit 40be9e6,
 #: ``ActivePoseConfig(tau=0.0, L=2)``, the module's peg fixture, random placement): per seed the
 #: decisions, the chosen candidates, every candidate's S and the returned pose.

@@ -81,6 +81,12 @@ from .posterior import PosePosterior, PosteriorConfig
 SELECTIONS = ("fusion", "random")
 
 
+#: The fields :meth:`ActivePoseConfig.paper` sets: every change of the default agent turned off.
+PAPER_SETTINGS: dict[str, Any] = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0,
+                                      max_occluded=1.0, check_path=False, candidate_sampling="cone",
+                                      refine_before_stop=False, candidate_screening=False)
+
+
 @dataclass(frozen=True)
 class ActivePoseConfig:
     """Alg. 1's parameters with the paper's defaults.
@@ -185,11 +191,7 @@ class ActivePoseConfig:
         estimate is returned), candidates imagined at the best estimate and ranked by that
         imagined view's own entropy and ``p_amb``, stop on ``p_amb < tau``, no lost-view or
         occlusion handling. ``overrides`` set other fields (e.g. ``lam``)."""
-        base = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
-                    check_path=False, candidate_sampling="cone", refine_before_stop=False,
-                    candidate_screening=False)
-        base.update(overrides)
-        return cls(**base)
+        return cls(**{**PAPER_SETTINGS, **overrides})
 
     @property
     def uses_posterior(self) -> bool:
@@ -775,4 +777,4 @@ class ActivePoseAgent(NBVAgent):
     name = "activepose"
 
 
-__all__ = ["ActivePoseAgent", "ActivePoseConfig", "CandidateScore", "EpisodeTrace", "NBVAgent", "ViewRecord"]
+__all__ = ["PAPER_SETTINGS", "ActivePoseAgent", "ActivePoseConfig", "CandidateScore", "EpisodeTrace", "NBVAgent", "ViewRecord"]

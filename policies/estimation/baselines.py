@@ -30,7 +30,7 @@ from activepose_envs.perception.protocol import Observation, PoseEstimator
 
 from policies.assessors.polar_cnn import PolarCNNConfig
 
-from .agent import ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
+from .agent import PAPER_SETTINGS, ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
 
 
 class FixedViewAgent(NBVAgent):
@@ -108,9 +108,7 @@ EMBEDDED_ASSESSOR_VARIANTS: dict[str, dict[str, Any]] = {
 #: ActivePose variants: method -> the config built from the default / paper config.
 ACTIVEPOSE_VARIANTS: dict[str, Any] = {
     "activepose": lambda c: c or ActivePoseConfig(),
-    "activepose_paper": lambda c: ActivePoseConfig.paper() if c is None else dataclasses.replace(
-        c, memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0, max_occluded=1.0,
-        check_path=False, candidate_sampling="cone"),
+    "activepose_paper": lambda c: ActivePoseConfig.paper() if c is None else dataclasses.replace(c, **PAPER_SETTINGS),
     "activepose_memory": lambda c: ActivePoseConfig.paper(memory=True),
     "activepose_posterior_nbv": lambda c: ActivePoseConfig.paper(posterior_nbv=True, lost_view_deg=15.0,
                                                                  max_occluded=0.5, check_path=True),

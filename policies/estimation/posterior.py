@@ -279,7 +279,7 @@ class PosePosterior:
         cfg = self.config
         idx, _ = self.top(cfg.refine_hypotheses)
         P = self.poses[idx].copy()
-        current = self._mean_score(P)
+        current = self._combined_scores(P)
         if np.all(np.isnan(current)):
             return 0
         axes = np.vstack([np.eye(3), -np.eye(3)])
@@ -300,7 +300,7 @@ class PosePosterior:
                     C[:, 1 + j] = P @ D
                 for j, d in enumerate(steps):
                     C[:, 1 + len(rots) + j, :3, 3] += d
-                sc = self._mean_score(C.reshape(-1, 4, 4)).reshape(len(P), -1)
+                sc = self._combined_scores(C.reshape(-1, 4, 4)).reshape(len(P), -1)
                 sc[:, 0] = current
                 best = np.nanargmax(np.where(np.isnan(sc), -np.inf, sc), axis=1)
                 moved |= best > 0
@@ -310,7 +310,7 @@ class PosePosterior:
         self._absorb(np.concatenate([self.poses, P[moved]]))
         return int(moved.sum())
 
-    def _mean_score(self, P: NDArray) -> NDArray[np.float64]:
+    def _combined_scores(self, P: NDArray) -> NDArray[np.float64]:
         """The combined score (``combine``) of base-frame poses over every view, unpolished."""
         S = np.column_stack([self._score_on(v, P, polish=False) for v in self.views])
         out = np.full(len(P), np.nan)
@@ -348,17 +348,15 @@ class PosePosterior:
         if truths == "uniform":
             wt = np.full(len(idx), 1.0 / len(idx))
         T_base_cam = np.asarray(T_base_cam, dtype=float)
-        T_cam_base = invert(T_base_cam)
-        H = np.ones(len(idx))
-        vis = np.zeros(len(idx), dtype=bool)
         views = [imagination.imagine(T_base_cam, self.poses[i]) for i in idx]
         if model == "twin":
             return self._predict_twin(imagination, T_base_cam, idx, wt, views)
-        for n, i in enumerate(idx):
-            v = views[n]
+        P = invert(T_base_cam) @ self.poses  # every hypothesis in the candidate camera
+        H = np.ones(len(idx))
+        vis = np.zeros(len(idx), dtype=bool)
+        for n, v in enumerate(views):
             if not v.visible:
                 continue
-            P = T_cam_base @ self.poses
             try:
                 s = self.estimator.score_poses(v.obs, P, cells=self.config.predict_cells) \
                     if self.config.predict_cells else self.estimator.score_poses(v.obs, P)
@@ -387,7 +385,7 @@ class PosePosterior:
         if rendered is not None and vis.any():
             sep = separable_pairs(*rendered)
             w_all = self.weights
-            for n, a in enumerate(idx):
+            for n in range(len(idx)):
                 if not vis[n]:
                     continue
                 w = w_all.copy()
