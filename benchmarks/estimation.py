@@ -326,6 +326,7 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
     from policies.estimation import make_agent
 
     rows = []
+    pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for obj in objects:
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
@@ -360,11 +361,18 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
                 if "refine" in tm:
                     rec["refine"].append(tm["refine"])
             agent.close()
-            rows.append({"object": object_label(obj), "method": method, "n": len(rec["nbv_evaluation"]),
-                         **{k: float(np.nanmedian(v)) if v and not np.all(np.isnan(v)) else float("nan")
-                            for k, v in rec.items()}})
+            rows.append(_timing_row(object_label(obj), method, rec))
+            for k, v in rec.items():
+                pooled[method][k].extend(v)
         env.close()
+    # every measured cycle of every part together: the median the <= 1 s target is about
+    rows += [_timing_row("all parts", method, pooled[method]) for method in methods if pooled[method]]
     return rows
+
+
+def _timing_row(obj: str, method: str, rec: dict[str, list[float]]) -> dict:
+    return {"object": obj, "method": method, "n": len(rec["nbv_evaluation"]),
+            **{k: float(np.nanmedian(v)) if v and not np.all(np.isnan(v)) else float("nan") for k, v in rec.items()}}
 
 
 # ----------------------------------------------------------------------------- tables
@@ -554,7 +562,8 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
                  "(IK + simulated min-jerk motion + rendering); sim_motion_s = simulated seconds of that motion; "
                  "nbv_cycle = decision + move + the new view's estimate (and posterior update), end to end, one "
                  "estimate per cycle (the current view's estimate belongs to the previous cycle); refine = the posterior's local search before a stop, where the "
-                 "new view stopped (not part of a cycle that moves).\n\n"
+                 "new view stopped (not part of a cycle that moves). Rows 'all parts': the median over every "
+                 "measured view of every part.\n\n"
                  + timing_prov + "\n\n")
         text += "| object | method | n | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 3) + "\n"
         for r in timing:
