@@ -17,7 +17,7 @@ iteration cap.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import mink
@@ -337,6 +337,28 @@ class ArmIK:
             if contacts:
                 return contacts
         return []
+
+    def plan_path(self, qpos_start: NDArray[np.float64], q_target: NDArray[np.float64],
+                  via: Sequence[NDArray[np.float64]] = (), steps: int = 16) -> NDArray[np.float64] | None:
+        """A collision-checked joint path from ``qpos_start`` (full qpos; its arm joints are the
+        start) to the arm joints ``q_target``: the arm waypoints ``(K, 7)``, start and target
+        included, that :class:`~activepose_envs.trajectory.JointTrajectory` executes. The straight
+        path when :meth:`path_contacts` finds it clear, else the first of the arm configurations
+        ``via`` (e.g. the home pose) that both straight segments reach without contact; ``None``
+        when neither is clear (the other DoFs stay at their ``qpos_start`` values)."""
+        q0 = np.asarray(qpos_start, dtype=float)
+        a0, a1 = q0[self._qadr].copy(), np.asarray(q_target, dtype=float)
+        if not self.path_contacts(q0, a1, steps):
+            return np.vstack([a0, a1])
+        for v in via:
+            v = np.asarray(v, dtype=float)
+            if self.path_contacts(q0, v, steps):
+                continue
+            qv = q0.copy()
+            qv[self._qadr] = v
+            if not self.path_contacts(qv, a1, steps):
+                return np.vstack([a0, v, a1])
+        return None
 
     def _arm_contacts(self, d: mujoco.MjData | None = None) -> list[tuple[str, str]]:
         d, m = (self._data if d is None else d), self.model

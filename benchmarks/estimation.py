@@ -3,7 +3,7 @@
     python -m benchmarks.estimation [--methods fixed_view,random_nbv,entropy_nbv,assessor_nbv,activepose_paper,activepose]
         [--ablations] [--placements high_entropy,random,hidden_feature] [--objects flange,keyed_shaft,bolt_plate,peg,<cad.stl>]
         [--trials 25] [--seed 0] [--workers 2] [--assessor embedded|vlm] [--timing N] [--out DIR]
-        [--backend process|ray] [--address auto]
+        [--motion straight|planned] [--backend process|ray] [--address auto]
 
 A trial is one ``ActivePose/Estimation-v0`` episode (D435 noise on, NBV budget L = 3) of
 one (object, placement, seed); every method runs on the same seeds (paired: same placement,
@@ -18,7 +18,9 @@ Assessor-NBV and Entropy-NBV), and the embedded assessor trained on the 2+2 cano
 exemplars only or on 2+2 random ones (with ``--assessor vlm``: the text-only prompt and
 random exemplars), ActivePose stopping only when also H < 0.15, and ActivePose with the embedded
 assessor's optional polar CNN stacked on its features (``activepose_cnn``). ``--timing N`` measures Table IV on N ambiguous views per object in this
-process (no caching).
+process (no caching). ``--motion planned`` runs the env with collision-checked joint paths
+(``ActivePose/Estimation-v0``'s ``motion``; the default, ``straight``, executes the straight joint
+path even where it crosses the other arm); its trials are kept apart from the straight ones.
 
 Methods that see the same image compute the same estimate; a per-trial memo of the
 estimator (keyed by the image bytes) lets the methods of one trial share that work, so all
@@ -39,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from activepose_envs.envs.estimation import MOTION_MODES
 from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
@@ -143,7 +146,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
 _CACHE: dict = {}
 
 
-def _setup(obj: str, placement: str, assessor_kind: str):
+def _setup(obj: str, placement: str, assessor_kind: str, motion: str = "straight"):
     """Per worker process: the env of the placement, and per object the shared (memoised)
     estimator, its assessors and one agent per method (an agent does not depend on the
     placement: sharing them across placements keeps a worker's memory to one set per part)."""
@@ -159,10 +162,10 @@ def _setup(obj: str, placement: str, assessor_kind: str):
         est = MemoEstimator(RenderCompareEstimator(part))
         _CACHE[key] = {"part": part, "est": est, "agents": {}, "assessors": {}, "envs": {}}
     ctx = _CACHE[key]
-    if placement not in ctx["envs"]:
-        ctx["envs"][placement] = gym.make("ActivePose/Estimation-v0", object=ctx["part"], placement=placement,
-                                          report_resolvable=True)
-    ctx["env"] = ctx["envs"][placement]
+    if (placement, motion) not in ctx["envs"]:
+        ctx["envs"][placement, motion] = gym.make("ActivePose/Estimation-v0", object=ctx["part"], placement=placement,
+                                                  motion=motion, report_resolvable=True)
+    ctx["env"] = ctx["envs"][placement, motion]
     return ctx
 
 
@@ -265,10 +268,12 @@ def _view_error(T_base_obj, info: dict) -> list[float] | None:
 
 def run_trial(job: dict) -> dict:
     """All methods of one (object, placement, seed) trial, in this worker process."""
-    ctx = _setup(job["object"], job["placement"], job["assessor"])
+    ctx = _setup(job["object"], job["placement"], job["assessor"], job.get("motion", "straight"))
     ctx["est"].clear()
     out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
            "seed": job["seed"], "assessor": job["assessor"], "version": RESULTS_VERSION, "methods": {}}
+    if job.get("motion", "straight") != "straight":
+        out["motion"] = job["motion"]
     try:
         out["oracle"] = oracle_within_g(ctx, job["seed"])
     except RuntimeError as e:  # e.g. hidden_feature of a part every configuration of which is resolvable
@@ -312,7 +317,7 @@ TIMING_KEYS = ("estimate", "assess", "posterior", "candidates", "imagine_renders
 
 
 def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
-                   methods: tuple[str, ...] = ("activepose", "activepose_paper")) -> list[dict]:
+                   methods: tuple[str, ...] = ("activepose", "activepose_paper"), motion: str = "straight") -> list[dict]:
     """Table IV components on ``n`` ambiguous first views per object and method (this process,
     no memo). The NBV cycle is the decision, the move and the new view's estimate (with the
     posterior update where the agent keeps one), end to end: one estimate per cycle (the first
@@ -331,14 +336,14 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
         assessor = build_assessor(part, est, assessor_kind, "activepose")
-        env = gym.make("ActivePose/Estimation-v0", object=part, placement="high_entropy")
+        env = gym.make("ActivePose/Estimation-v0", object=part, placement="high_entropy", motion=motion)
         for method in methods:
             agent = make_agent(method, part, assessor, est)
             rec: dict[str, list[float]] = defaultdict(list)
             s = seed
             while len(rec["nbv_evaluation"]) < n and s < seed + 10 * n:
                 obs, info = env.reset(seed=s)
-                agent.reset(seed=s)
+                agent.reset(obs, info, seed=s)
                 s += 1
                 t0 = time.perf_counter()
                 action = agent.act(obs)
@@ -587,6 +592,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
+    ap.add_argument("--motion", default="straight", choices=list(MOTION_MODES),
+                    help="the env's joint paths (ActivePose/Estimation-v0's motion); trials of another mode "
+                         "belong in another --out directory")
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     add_backend_arguments(ap)
@@ -606,7 +614,7 @@ def main(argv: list[str] | None = None) -> None:
     placements = [p.strip() for p in args.placements.split(",") if p.strip()]
     objects = resolve_objects(args.objects)
     jobs = [{"key": f"{object_label(o)}|{p}|{s}|{args.assessor}|{','.join(methods)}", "object": o, "placement": p,
-             "seed": s, "methods": methods, "assessor": args.assessor}
+             "seed": s, "methods": methods, "assessor": args.assessor, "motion": args.motion}
             for s in range(args.seed, args.seed + args.trials) for p in placements for o in objects]
     # Seed-major order: a run stopped early still has about as many trials in every cell.
     # Trials whose methods were already run under another method list are reused per method.
@@ -614,6 +622,7 @@ def main(argv: list[str] | None = None) -> None:
     from .common import load_done
 
     records_now = load_done(out_jsonl)
+    records_now = {k: r for k, r in records_now.items() if r.get("motion", "straight") == args.motion}
     done = {k: c for k, r in records_now.items() if (c := current_record(r)) is not None}
     have = defaultdict(set)
     for r in done.values():
@@ -626,7 +635,8 @@ def main(argv: list[str] | None = None) -> None:
         missing = [m for m in methods if m not in have[(object_label(j["object"]), j["placement"], j["seed"], j["assessor"])]]
         j["methods"] = missing
         j["key"] = (f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
-                    f"|v{max([RESULTS_VERSION] + [version_of(m) for m in missing])}")
+                    f"|v{max([RESULTS_VERSION] + [version_of(m) for m in missing])}"
+                    + (f"|{args.motion}" if args.motion != "straight" else ""))
     jobs = [j for j in jobs if j["methods"]]
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "estimation_runs.json"
@@ -637,11 +647,11 @@ def main(argv: list[str] | None = None) -> None:
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials", backend=args.backend,
                address=args.address)
     records = [r for r in (current_record(x) for x in load_done(out_jsonl).values()) if r is not None
-               and r["assessor"] == args.assessor
+               and r["assessor"] == args.assessor and r.get("motion", "straight") == args.motion
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
     timing_path = args.out / "estimation_timing.json"
     if args.timing:
-        timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor)
+        timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor, motion=args.motion)
         timing_path.write_text(json.dumps({"provenance": prov, "rows": timing}, indent=1))
         timing_prov = prov
     elif timing_path.is_file():  # Table IV of an earlier --timing run

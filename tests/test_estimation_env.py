@@ -163,3 +163,52 @@ def test_unknown_placement_and_object_are_explained():
         gym.make("ActivePose/Estimation-v0", placement="nowhere")
     with pytest.raises(Exception, match="flange"):
         gym.make("ActivePose/Estimation-v0", object="no_such_part")
+
+
+def test_planned_motion_goes_around_the_other_arm_or_refuses():
+    """``motion="planned"``: a move whose straight joint path crosses something goes through the
+    home pose when that path is clear (no contact on the way, the camera arrives), and is refused
+    when neither is; the default straight motion pushes through and reports the contacts."""
+    from activepose_envs.candidates import CandidateConfig
+
+    planned = gym.make("ActivePose/Estimation-v0", object="flange", placement="random", motion="planned")
+    straight = gym.make("ActivePose/Estimation-v0", object="flange", placement="random")
+    u = planned.unwrapped
+    obs, info = planned.reset(seed=1)
+    straight.reset(seed=1)
+    assert info["motion_planning"] == "planned"
+    T_obj = info["privileged"]["T_base_obj"]
+    G = CandidateGenerator(u.ik, CandidateConfig(M=24, sampling="hemisphere"))
+    cs = G.generate(obs["camera_pose"], T_obj[:3, 3], u.data.qpos, np.random.default_rng(0))
+    around = refused = None
+    for c in cs.candidates:
+        if not u.ik.path_contacts(u.data.qpos, c.q):
+            continue
+        path = u.ik.plan_path(u.data.qpos, c.q, via=[u.sensing_home])
+        if path is None and refused is None:
+            refused = c
+        elif path is not None and around is None:
+            around = c
+            assert len(path) == 3 and np.allclose(path[1], u.sensing_home)
+            q_via = u.data.qpos.copy()
+            q_via[u.workcell.ids.sensing_qpos] = path[1]
+            assert not u.ik.path_contacts(u.data.qpos, path[1]) and not u.ik.path_contacts(q_via, path[2])
+    assert around is not None and refused is not None, "seed 1's candidates no longer include both cases"
+
+    q_before = obs["joint_pos"].copy()
+    obs, _, term, _, info = planned.step(action_from_poses(refused.T_base_cam, T_obj, False))
+    assert not info["moved"] and "refused" in info["motion"] and info["nbv_count"] == 0 and not term
+    np.testing.assert_allclose(obs["joint_pos"], q_before, atol=1e-6)
+
+    obs, _, _, _, info = planned.step(action_from_poses(around.T_base_cam, T_obj, False))
+    assert info["moved"] and info["motion"]["waypoints"] == 3 and info["motion"]["contacts_during_motion"] == 0
+    np.testing.assert_allclose(obs["camera_pose"][:3, 3], around.T_base_cam[:3, 3], atol=3e-3)
+    _, _, _, _, info = straight.step(action_from_poses(around.T_base_cam, T_obj, False))
+    assert info["moved"] and info["motion"]["waypoints"] == 2 and info["motion"]["contacts_during_motion"] > 0
+    planned.close()
+    straight.close()
+
+
+def test_unknown_motion_mode_is_explained():
+    with pytest.raises(ValueError, match="motion must be one of"):
+        gym.make("ActivePose/Estimation-v0", object="flange", motion="teleport")

@@ -220,3 +220,34 @@ def test_default_agent_returns_the_posterior_and_reports_what_it_could_not_resol
     assert tr.ambiguous and tr.info["reported_ambiguous"] and tr.remaining
     assert all(T.shape == (4, 4) for T, _ in tr.remaining)
     assert sum(w for _, w in tr.remaining) == pytest.approx(1.0)
+
+
+def test_path_check_follows_the_envs_motion_planning(setup):
+    """``check_path`` bars a candidate by the path the env will execute: the straight joint path,
+    or, when the env reports ``motion_planning == "planned"`` at reset, the path it would plan
+    (straight, else through the home pose)."""
+    from activepose_envs.candidates import CandidateConfig, CandidateGenerator
+
+    part, est, assessor, env = setup
+    agent = ActivePoseAgent(part, assessor, est)
+    found = None
+    for seed in range(6):
+        obs, info = env.reset(seed=seed)
+        T_obj = info["privileged"]["T_base_obj"]
+        q_now = agent._agent_qpos(obs, T_obj)
+        G = CandidateGenerator(agent.ik, CandidateConfig(M=24, sampling="hemisphere"))
+        for c in G.generate(obs["camera_pose"], T_obj[:3, 3], q_now, np.random.default_rng(0)).candidates:
+            home = agent._data.qpos[agent.workcell.ids.sensing_qpos]
+            if agent.ik.path_contacts(q_now, c.q) and agent.ik.plan_path(q_now, c.q, via=[home]) is not None:
+                found = (obs, q_now, c.q)
+                break
+        if found:
+            break
+    assert found is not None, "no candidate whose straight path is blocked and the path through home is clear"
+    obs, q_now, q = found
+    agent.reset(obs, {"motion_planning": "straight"})
+    assert agent._path_blocked(q_now, q)
+    agent.reset(obs, {"motion_planning": "planned"})
+    assert not agent._path_blocked(q_now, q)
+    agent.reset(obs, {})  # an env that does not say: the straight path
+    assert agent._path_blocked(q_now, q)

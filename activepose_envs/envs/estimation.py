@@ -21,7 +21,15 @@ at 640x480, 923.4 px at 1280x720), ``camera_pose``, ``joint_pos`` and ``nbv_rema
 
 A move is IK-checked (:class:`~activepose_envs.kinematics.CameraIK`): a feasible target is
 executed by simulating the arm along a minimum-jerk joint trajectory; an infeasible one
-leaves the arm where it is and is reported in ``info["ik"]``. Only executed moves count
+leaves the arm where it is and is reported in ``info["ik"]``. The joint path (``motion``):
+``"straight"`` (default) interpolates from the current joints to the IK solution and executes it
+as it is; where it crosses the manipulation arm or the table, MuJoCo's position servos push the
+sensing arm through (``info["motion"]["contacts_during_motion"]`` counts those contacts), which a
+real arm would not do. ``"planned"`` checks the path first
+(:meth:`~activepose_envs.kinematics.ArmIK.plan_path`): the straight path when it is clear, else
+one through the sensing arm's home configuration, and when neither is clear the move is refused
+like an infeasible one (the arm stays, ``info["motion"]["refused"]`` says why). Either way
+``info["motion_planning"]`` names the mode, so an agent can check its candidates the same way. Only executed moves count
 towards the NBV budget ``L`` (``nbv_budget``). A move requested once the budget is spent
 ends the episode and scores the estimate sent with it. ``max_steps`` (default ``2L + 2``)
 truncates an agent that keeps requesting infeasible moves.
@@ -60,6 +68,9 @@ from ..spaces import PoseVectorSpace
 from ..rendering import Renderer, RenderOptions, mask_from_segmentation
 from ..trajectory import JointTrajectory, follow
 from ..workcell import Workcell, WorkcellConfig, compile_workcell
+
+#: ``EstimationEnv(motion=...)``: how a move's joint path is made (module docstring)
+MOTION_MODES = ("straight", "planned")
 
 SUCCESS_TRANS_TOL = 0.005  # metres
 SUCCESS_ROT_TOL_DEG = 5.0
@@ -100,6 +111,7 @@ class EstimationEnv(gym.Env):
         ik_config: IKConfig | None = None,
         noise_config: D435NoiseConfig | None = None,
         report_resolvable: bool = False,
+        motion: str = "straight",
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -110,8 +122,11 @@ class EstimationEnv(gym.Env):
             object=object, placement=placement, nbv_budget=nbv_budget, render_mode=render_mode, noise=noise,
             image_size=image_size, units=units, move_cost=move_cost, max_steps=max_steps,
             workcell_config=workcell_config, ik_config=ik_config, noise_config=noise_config,
-            report_resolvable=report_resolvable,
+            report_resolvable=report_resolvable, motion=motion,
         )
+        if motion not in MOTION_MODES:
+            raise ValueError(f"motion must be one of {MOTION_MODES}, got {motion!r}")
+        self.motion = motion
         self.report_resolvable = bool(report_resolvable)
         self.part: Part = resolve_object(object, units=units)
         if isinstance(placement, str):
@@ -172,6 +187,8 @@ class EstimationEnv(gym.Env):
         self._noise_rng = np.random.default_rng()
         self._obs: dict[str, NDArray] | None = None
         self._q_home = self.data.qpos.copy()
+        #: the sensing arm's home joints: the waypoint of a planned path (``motion="planned"``)
+        self.sensing_home = self.data.qpos[self.workcell.ids.sensing_qpos].copy()
         self._watch = set(self.ik.arm_geoms)
 
     # ------------------------------------------------------------------ helpers
@@ -231,6 +248,7 @@ class EstimationEnv(gym.Env):
             "nbv_budget": self.nbv_budget,
             "object_visible_px": int(self._obs["mask"].sum()) if self._obs is not None else 0,
             "placement": self.placement_name,
+            "motion_planning": self.motion,
             "resolvable": self._resolvable,
             "privileged": {"T_base_obj": self.T_base_obj_true(), "T_world_base": self.T_world_base.copy()},
         }
@@ -418,15 +436,22 @@ class EstimationEnv(gym.Env):
             terminated = True
         else:
             ik_res = self.ik.solve(T_cam, self.data.qpos)
+            ids = self.workcell.ids
+            waypoints = None
             if ik_res.feasible:
-                ids = self.workcell.ids
-                traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.sensing_qpos], ik_res.q]))
+                waypoints = np.vstack([self.data.qpos[ids.sensing_qpos], ik_res.q])
+                if self.motion == "planned":
+                    waypoints = self.ik.plan_path(self.data.qpos, ik_res.q, via=[self.sensing_home])
+                    if waypoints is None:
+                        motion = {"refused": "no collision-free joint path (straight or through the home pose)"}
+            if waypoints is not None:
+                traj = JointTrajectory.plan(waypoints)
                 fr = follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, self._watch)
                 moved = True
                 self._nbv_count += 1
                 reward -= self.move_cost
                 motion = {"duration_s": traj.duration, "final_joint_error_rad": fr.final_error,
-                          "contacts_during_motion": len(fr.contacts)}
+                          "contacts_during_motion": len(fr.contacts), "waypoints": len(waypoints)}
         obs = self._observe()
         info = self._info()
         info.update({"ik": _ik_info(ik_res), "moved": moved, "motion": motion, "stopped": stop})

@@ -118,8 +118,9 @@ class ActivePoseConfig:
     (directions within this angle of a view that lost the part are not chosen again; 0: off),
     ``max_occluded`` (a candidate whose part is more than this share hidden by the robot, ray
     cast in the agent's model, counts as unseen; 1: no check), ``check_path`` (a candidate whose
-    straight joint path from the current configuration hits something in the agent's model
-    counts as unseen: the env executes that path and stops where the arm is blocked),
+    joint path from the current configuration hits something in the agent's model counts as
+    unseen: the straight path, or with an env that plans its paths, ``info["motion_planning"] ==
+    "planned"`` at reset, the path it would plan; see ``ActivePose/Estimation-v0``'s ``motion``),
     ``refine_before_stop`` (with ``memory``: before stopping, the posterior's heaviest hypotheses
     get a score-guided local search on every view, :meth:`PosePosterior.refine`, and the stop rule
     is checked again on the refined posterior), ``posterior``: the posterior's settings. ``candidate_sampling``: where G draws its ``M``
@@ -315,6 +316,7 @@ class NBVAgent:
         self._imagination: RobotImagination | None = None
         self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
         self.rng = np.random.default_rng(config.seed)
+        self._motion_planning = "straight"  # the env's, read at reset (see reset)
         self.trace = EpisodeTrace()
         self._pending: list[int] = []  # remaining candidates, best first, for a refused move
         self._last_valid: NDArray | None = None
@@ -331,6 +333,9 @@ class NBVAgent:
         """Start a new episode (``seed`` re-seeds the candidate sampler; ``obs``/``info`` are
         accepted for the ``policy.reset(obs, info)`` convention of ``activepose-inspect``)."""
         self.rng = np.random.default_rng(self.config.seed if seed is None else seed)
+        #: how the env makes a move's joint path (its ``info["motion_planning"]``; ``check_path``
+        #: checks candidates the same way): "straight" unless the env says "planned"
+        self._motion_planning = str((info or {}).get("motion_planning", "straight"))
         self.trace = EpisodeTrace(seed=seed)
         self._pending = []
         self._last_valid = None
@@ -622,8 +627,8 @@ class NBVAgent:
         for c in candidates:
             barred = self._barred(c.T_base_cam, T_best)
             why = "lost direction" if barred else ""
-            if cfg.check_path and not barred and self.ik.path_contacts(q_now, c.q):
-                barred = True  # the straight joint path the env executes would hit something
+            if cfg.check_path and not barred and self._path_blocked(q_now, c.q):
+                barred = True  # the joint path the env executes would hit something
                 why = "path blocked"
             occ = 0.0
             if cfg.max_occluded < 1.0 and not barred:
@@ -665,6 +670,15 @@ class NBVAgent:
         if timings_ms is not None:
             timings_ms.update({"posterior_predict": (t1 - t0) * 1e3, "imagined_assess": (t2 - t1) * 1e3})
         return out
+
+    def _path_blocked(self, q_now: NDArray, q_target: NDArray) -> bool:
+        """Would the joint path the env executes to ``q_target`` hit something in the agent's
+        model? The straight path, or with an env that plans (``motion="planned"``) the one it
+        plans: straight when clear, else through the sensing arm's home configuration."""
+        if self._motion_planning == "planned":
+            home = self._data.qpos[self.workcell.ids.sensing_qpos]
+            return self.ik.plan_path(q_now, q_target, via=[home]) is None
+        return bool(self.ik.path_contacts(q_now, q_target))
 
     def _imagined_poses(self, rec: ViewRecord, T_plan: NDArray) -> list[tuple[NDArray, float]]:
         """The object poses (base frame) to imagine candidates under, with their weights."""
