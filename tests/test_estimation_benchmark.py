@@ -83,3 +83,18 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     assert version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == 11 < ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
     assert version_of("fixed_view+pose_servo") == 4 and version_of("activepose") == ASM_V
+
+
+@pytest.mark.timeout(600)
+def test_trials_of_another_motion_mode_are_kept_apart(tmp_path):
+    """``--motion planned`` in a directory that holds straight-motion trials runs its own trials and
+    tabulates only those; the straight ones stay and are not counted as done."""
+    out = tmp_path / "res"
+    env = dict(os.environ)
+    for extra in ([], ["--motion", "planned"]):
+        res = subprocess.run(_run(out, 1) + extra, capture_output=True, text=True, env=env, timeout=500)
+        assert res.returncode == 0, res.stderr[-2000:]
+    recs = _records(out / "estimation_trials.jsonl")
+    assert sorted(r.get("motion", "straight") for r in recs) == ["planned", "straight"]
+    assert len({r["key"] for r in recs}) == 2
+    assert "random/peg 1" in (out / "estimation.md").read_text()
