@@ -266,13 +266,18 @@ def _view_error(T_base_obj, info: dict) -> list[float] | None:
     return [round(float(dt) * 1e3, 2), round(float(dr), 2)]
 
 
+def _motion(r: dict) -> str:
+    """The env motion mode of a job or trial record (``"straight"`` where it names none)."""
+    return r.get("motion", "straight")
+
+
 def run_trial(job: dict) -> dict:
     """All methods of one (object, placement, seed) trial, in this worker process."""
-    ctx = _setup(job["object"], job["placement"], job["assessor"], job.get("motion", "straight"))
+    ctx = _setup(job["object"], job["placement"], job["assessor"], _motion(job))
     ctx["est"].clear()
     out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
            "seed": job["seed"], "assessor": job["assessor"], "version": RESULTS_VERSION, "methods": {}}
-    if job.get("motion", "straight") != "straight":
+    if _motion(job) != "straight":
         out["motion"] = job["motion"]
     try:
         out["oracle"] = oracle_within_g(ctx, job["seed"])
@@ -370,7 +375,7 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
             for k, v in rec.items():
                 pooled[method][k].extend(v)
         env.close()
-    # every measured cycle of every part together: the median the <= 1 s target is about
+    # every measured cycle of every part together
     rows += [_timing_row("all parts", method, pooled[method]) for method in methods if pooled[method]]
     return rows
 
@@ -593,8 +598,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
     ap.add_argument("--motion", default="straight", choices=list(MOTION_MODES),
-                    help="the env's joint paths (ActivePose/Estimation-v0's motion); trials of another mode "
-                         "belong in another --out directory")
+                    help="the env's joint paths (ActivePose/Estimation-v0's motion); trials of each mode are "
+                         "resumed and tabulated apart, also in one --out directory")
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR)
     add_backend_arguments(ap)
@@ -621,8 +626,7 @@ def main(argv: list[str] | None = None) -> None:
     out_jsonl = args.out / "estimation_trials.jsonl"
     from .common import load_done
 
-    records_now = load_done(out_jsonl)
-    records_now = {k: r for k, r in records_now.items() if r.get("motion", "straight") == args.motion}
+    records_now = {k: r for k, r in load_done(out_jsonl).items() if _motion(r) == args.motion}
     done = {k: c for k, r in records_now.items() if (c := current_record(r)) is not None}
     have = defaultdict(set)
     for r in done.values():
@@ -647,7 +651,7 @@ def main(argv: list[str] | None = None) -> None:
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials", backend=args.backend,
                address=args.address)
     records = [r for r in (current_record(x) for x in load_done(out_jsonl).values()) if r is not None
-               and r["assessor"] == args.assessor and r.get("motion", "straight") == args.motion
+               and r["assessor"] == args.assessor and _motion(r) == args.motion
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
     timing_path = args.out / "estimation_timing.json"
     if args.timing:

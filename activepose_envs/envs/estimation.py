@@ -29,8 +29,8 @@ real arm would not do. ``"planned"`` checks the path first
 (:meth:`~activepose_envs.kinematics.ArmIK.plan_path`): the straight path when it is clear, else
 one through the sensing arm's home configuration, and when neither is clear the move is refused
 like an infeasible one (the arm stays, ``info["motion"]["refused"]`` says why). Either way
-``info["motion_planning"]`` names the mode, so an agent can check its candidates the same way. Only executed moves count
-towards the NBV budget ``L`` (``nbv_budget``). A move requested once the budget is spent
+``info["motion_planning"]`` names the mode, so an agent can check its candidates the same way.
+Only executed moves count towards the NBV budget ``L`` (``nbv_budget``). A move requested once the budget is spent
 ends the episode and scores the estimate sent with it. ``max_steps`` (default ``2L + 2``)
 truncates an agent that keeps requesting infeasible moves.
 
@@ -188,7 +188,7 @@ class EstimationEnv(gym.Env):
         self._obs: dict[str, NDArray] | None = None
         self._q_home = self.data.qpos.copy()
         #: the sensing arm's home joints: the waypoint of a planned path (``motion="planned"``)
-        self.sensing_home = self.data.qpos[self.workcell.ids.sensing_qpos].copy()
+        self.sensing_home = self._q_home[self.workcell.ids.sensing_qpos].copy()
         self._watch = set(self.ik.arm_geoms)
 
     # ------------------------------------------------------------------ helpers
@@ -438,12 +438,12 @@ class EstimationEnv(gym.Env):
             ik_res = self.ik.solve(T_cam, self.data.qpos)
             ids = self.workcell.ids
             waypoints = None
-            if ik_res.feasible:
+            if ik_res.feasible and self.motion == "planned":
+                waypoints = self.ik.plan_path(self.data.qpos, ik_res.q, via=[self.sensing_home])
+                if waypoints is None:
+                    motion = {"refused": "no collision-free joint path (straight or through the home pose)"}
+            elif ik_res.feasible:
                 waypoints = np.vstack([self.data.qpos[ids.sensing_qpos], ik_res.q])
-                if self.motion == "planned":
-                    waypoints = self.ik.plan_path(self.data.qpos, ik_res.q, via=[self.sensing_home])
-                    if waypoints is None:
-                        motion = {"refused": "no collision-free joint path (straight or through the home pose)"}
             if waypoints is not None:
                 traj = JointTrajectory.plan(waypoints)
                 fr = follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, self._watch)
