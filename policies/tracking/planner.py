@@ -63,11 +63,11 @@ class PlannerConfig:
     w_worst: float = 0.0  # weight of the worst instant's visibility against the mean over the look-ahead
     w_travel: float = 0.15  # score per second of travel at the joint velocity limit
     w_standoff: float = 0.5  # score per metre off the preferred standoff
-    max_dir_step: float = 0.12  # rad per step the viewing direction may turn (orbit)
+    max_dir_step: float = 0.24  # rad per step the viewing direction may turn (orbit)
     min_distance: float = 0.26  # m: closer than this the camera backs off before it orbits on
     max_standoff_step: float = 0.02  # m per step
-    max_step: float = 0.045  # m per step of the camera target
-    max_rot_step: float = 0.25  # rad per step of the camera target
+    max_step: float = 0.09  # m per step of the camera target (the env's IK clips it to the joint limits)
+    max_rot_step: float = 0.35  # rad per step of the camera target
     max_roll_step: float = 0.05
     joint_velocity: float = 2.0  # rad/s (the env's sensing_max_velocity)
     visibility_points: int = 48  # surface samples of the planning visibility model
