@@ -34,6 +34,18 @@ def time_calls(fn: Callable[[], object], n: int, warmup: int = 2) -> np.ndarray:
     return out
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux), or ``""`` where the system does not say
+    (timings in the results depend on it, not only on the number of cores)."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
 def provenance(module: str) -> str:
     """Markdown lines naming the command, commit, date and machine of a run."""
     try:
@@ -53,7 +65,8 @@ def provenance(module: str) -> str:
             f"- command: `{('python -m ' + module + ' ' + args).strip()}`",
             f"- commit: {commit}",
             f"- date: {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"- machine: {platform.processor() or platform.machine()}"
+            + (f" ({cpu_model()})" if cpu_model() else "") + f", {os.cpu_count()} cores, "
             f"Python {platform.python_version()}, MUJOCO_GL={os.environ.get('MUJOCO_GL', '?')}",
         ]
     )
