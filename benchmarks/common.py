@@ -60,13 +60,14 @@ def provenance(module: str) -> str:
     except (OSError, subprocess.SubprocessError):
         commit = "unknown"
     args = " ".join(shlex.quote(a) for a in sys.argv[1:])
+    cpu = cpu_model()
     return "\n".join(
         [
             f"- command: `{('python -m ' + module + ' ' + args).strip()}`",
             f"- commit: {commit}",
             f"- date: {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
             f"- machine: {platform.processor() or platform.machine()}"
-            + (f" ({cpu_model()})" if cpu_model() else "") + f", {os.cpu_count()} cores, "
+            + (f" ({cpu})" if cpu else "") + f", {os.cpu_count()} cores, "
             f"Python {platform.python_version()}, MUJOCO_GL={os.environ.get('MUJOCO_GL', '?')}",
         ]
     )
