@@ -97,12 +97,13 @@ def _setup(method_name: str, job: dict):
 #: agent's G samples the whole hemisphere (``ActivePoseConfig.candidate_sampling``): ``activepose``
 #: is rerun; ``activepose_paper`` keeps its version 13 trials. 15: the default agent refines its
 #: posterior before it stops and screens G's poses (``refine_before_stop``, ``candidate_screening``):
-#: ``activepose`` is rerun, the others keep their trials.
-RESULTS_VERSION = 15
+#: ``activepose`` is rerun, the others keep their trials. 16: the estimate phase's camera moves
+#: follow collision-checked joint paths (``EstimationEnv(motion="planned")``, the default; before,
+#: a straight joint path could push through the manipulation arm): every method that moves the
+#: camera is rerun; Fixed-View and the oracle, which never move it, keep their version 11 trials.
+RESULTS_VERSION = 16
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
-METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11,
-                                   "random_nbv+pose_servo": 12, "activepose_stopH": 12, "activepose_cnn": 12,
-                                   "activepose_paper": 13}
+METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11}
 
 
 def version_of(method: str) -> int:

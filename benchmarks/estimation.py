@@ -18,9 +18,9 @@ Assessor-NBV and Entropy-NBV), and the embedded assessor trained on the 2+2 cano
 exemplars only or on 2+2 random ones (with ``--assessor vlm``: the text-only prompt and
 random exemplars), ActivePose stopping only when also H < 0.15, and ActivePose with the embedded
 assessor's optional polar CNN stacked on its features (``activepose_cnn``). ``--timing N`` measures Table IV on N ambiguous views per object in this
-process (no caching). ``--motion planned`` runs the env with collision-checked joint paths
-(``ActivePose/Estimation-v0``'s ``motion``; the default, ``straight``, executes the straight joint
-path even where it crosses the other arm); its trials are kept apart from the straight ones.
+process (no caching). ``--motion`` is the env's joint paths (``ActivePose/Estimation-v0``'s
+``motion``): ``planned`` (default) collision-checked, ``straight`` executed even where they cross the
+other arm; trials of each mode are kept apart (records that name no mode ran straight).
 
 Methods that see the same image compute the same estimate; a per-trial memo of the
 estimator (keyed by the image bytes) lets the methods of one trial share that work, so all
@@ -146,7 +146,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
 _CACHE: dict = {}
 
 
-def _setup(obj: str, placement: str, assessor_kind: str, motion: str = "straight"):
+def _setup(obj: str, placement: str, assessor_kind: str, motion: str = "planned"):
     """Per worker process: the env of the placement, and per object the shared (memoised)
     estimator, its assessors and one agent per method (an agent does not depend on the
     placement: sharing them across placements keeps a worker's memory to one set per part)."""
@@ -267,7 +267,8 @@ def _view_error(T_base_obj, info: dict) -> list[float] | None:
 
 
 def _motion(r: dict) -> str:
-    """The env motion mode of a job or trial record (``"straight"`` where it names none)."""
+    """The env motion mode of a job or trial record (``"straight"`` where it names none: such records
+    were written before the env planned its paths)."""
     return r.get("motion", "straight")
 
 
@@ -322,7 +323,7 @@ TIMING_KEYS = ("estimate", "assess", "posterior", "candidates", "imagine_renders
 
 
 def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
-                   methods: tuple[str, ...] = ("activepose", "activepose_paper"), motion: str = "straight") -> list[dict]:
+                   methods: tuple[str, ...] = ("activepose", "activepose_paper"), motion: str = "planned") -> list[dict]:
     """Table IV components on ``n`` ambiguous first views per object and method (this process,
     no memo). The NBV cycle is the decision, the move and the new view's estimate (with the
     posterior update where the agent keeps one), end to end: one estimate per cycle (the first
@@ -597,7 +598,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
-    ap.add_argument("--motion", default="straight", choices=list(MOTION_MODES),
+    ap.add_argument("--motion", default="planned", choices=list(MOTION_MODES),
                     help="the env's joint paths (ActivePose/Estimation-v0's motion); trials of each mode are "
                          "resumed and tabulated apart, also in one --out directory")
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")

@@ -75,11 +75,11 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     # the assessor; those that never ask it (Fixed-View, the oracle) keep their version 11 trials
     from benchmarks import assembly
 
-    # 13: ActivePose is the posterior agent: only it reruns; the Alg. 1-based methods keep version 12;
-    # 14: its G samples the hemisphere, 15: it refines before stopping and screens G: only it
-    # reruns, Alg. 1 keeps version 13
-    assert version_of("activepose") == ASM_V == 15 and version_of("activepose_paper") == 13
-    assert version_of("random_nbv+pose_servo") == version_of("activepose_cnn") == version_of("activepose_stopH") == 12
+    # 16: the estimate phase's moves follow planned joint paths: every method that moves the camera
+    # reruns; those that never move it keep their version 11 trials
+    assert ASM_V == 16
+    for moving in ("activepose", "activepose_paper", "random_nbv+pose_servo", "activepose_cnn", "activepose_stopH"):
+        assert version_of(moving) == ASM_V
     assert version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == 11 < ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
     assert version_of("fixed_view+pose_servo") == 4 and version_of("activepose") == ASM_V
@@ -87,11 +87,11 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
 
 @pytest.mark.timeout(600)
 def test_trials_of_another_motion_mode_are_kept_apart(tmp_path):
-    """``--motion planned`` in a directory that holds straight-motion trials runs its own trials and
-    tabulates only those; the straight ones stay and are not counted as done."""
+    """``--motion straight`` in a directory that holds trials of the default planned motion runs its
+    own trials and tabulates only those; the planned ones stay and are not counted as done."""
     out = tmp_path / "res"
     env = dict(os.environ)
-    for extra in ([], ["--motion", "planned"]):
+    for extra in ([], ["--motion", "straight"]):
         res = subprocess.run(_run(out, 1) + extra, capture_output=True, text=True, env=env, timeout=500)
         assert res.returncode == 0, res.stderr[-2000:]
     recs = _records(out / "estimation_trials.jsonl")

@@ -166,13 +166,13 @@ def test_unknown_placement_and_object_are_explained():
 
 
 def test_planned_motion_goes_around_the_other_arm_or_refuses():
-    """``motion="planned"``: a move whose straight joint path crosses something goes through the
-    home pose when that path is clear (no contact on the way, the camera arrives), and is refused
-    when neither is; the default straight motion pushes through and reports the contacts."""
+    """``motion="planned"`` (the default): a move whose straight joint path crosses something goes
+    through the home pose when that path is clear (no contact on the way, the camera arrives), and
+    is refused when neither is; ``motion="straight"`` pushes through and reports the contacts."""
     from activepose_envs.candidates import CandidateConfig
 
-    planned = gym.make("ActivePose/Estimation-v0", object="flange", placement="random", motion="planned")
-    straight = gym.make("ActivePose/Estimation-v0", object="flange", placement="random")
+    planned = gym.make("ActivePose/Estimation-v0", object="flange", placement="random")
+    straight = gym.make("ActivePose/Estimation-v0", object="flange", placement="random", motion="straight")
     u = planned.unwrapped
     obs, info = planned.reset(seed=1)
     straight.reset(seed=1)

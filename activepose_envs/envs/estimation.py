@@ -22,14 +22,15 @@ at 640x480, 923.4 px at 1280x720), ``camera_pose``, ``joint_pos`` and ``nbv_rema
 A move is IK-checked (:class:`~activepose_envs.kinematics.CameraIK`): a feasible target is
 executed by simulating the arm along a minimum-jerk joint trajectory; an infeasible one
 leaves the arm where it is and is reported in ``info["ik"]``. The joint path (``motion``):
-``"straight"`` (default) interpolates from the current joints to the IK solution and executes it
+``"planned"`` (default) checks the path first
+(:meth:`~activepose_envs.kinematics.ArmIK.plan_path`): the straight joint path from the current
+joints to the IK solution when it is clear, else one through the sensing arm's home
+configuration, and when neither is clear the move is refused like an infeasible one (the arm
+stays, ``info["motion"]["refused"]`` says why). ``"straight"`` executes the straight joint path
 as it is; where it crosses the manipulation arm or the table, MuJoCo's position servos push the
 sensing arm through (``info["motion"]["contacts_during_motion"]`` counts those contacts), which a
-real arm would not do. ``"planned"`` checks the path first
-(:meth:`~activepose_envs.kinematics.ArmIK.plan_path`): the straight path when it is clear, else
-one through the sensing arm's home configuration, and when neither is clear the move is refused
-like an infeasible one (the arm stays, ``info["motion"]["refused"]`` says why). Either way
-``info["motion_planning"]`` names the mode, so an agent can check its candidates the same way.
+real arm would not do. Either way ``info["motion_planning"]`` names the mode, so an agent can
+check its candidates the same way.
 Only executed moves count towards the NBV budget ``L`` (``nbv_budget``). A move requested once the budget is spent
 ends the episode and scores the estimate sent with it. ``max_steps`` (default ``2L + 2``)
 truncates an agent that keeps requesting infeasible moves.
@@ -111,7 +112,7 @@ class EstimationEnv(gym.Env):
         ik_config: IKConfig | None = None,
         noise_config: D435NoiseConfig | None = None,
         report_resolvable: bool = False,
-        motion: str = "straight",
+        motion: str = "planned",
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
