@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from activepose_envs.envs.estimation import MOTION_MODES
+from activepose_envs.envs.estimation import DEFAULT_MOTION, MOTION_MODES
 from policies.estimation.baselines import EMBEDDED_ASSESSOR_VARIANTS
 
 from .common import (RESULTS_DIR, add_backend_arguments, check_backend_arguments, provenance, run_trials,
@@ -146,7 +146,7 @@ def build_assessor(part, estimator, kind: str, method: str, seed: int = 0):
 _CACHE: dict = {}
 
 
-def _setup(obj: str, placement: str, assessor_kind: str, motion: str = "planned"):
+def _setup(obj: str, placement: str, assessor_kind: str, motion: str = DEFAULT_MOTION):
     """Per worker process: the env of the placement, and per object the shared (memoised)
     estimator, its assessors and one agent per method (an agent does not depend on the
     placement: sharing them across placements keeps a worker's memory to one set per part)."""
@@ -323,7 +323,7 @@ TIMING_KEYS = ("estimate", "assess", "posterior", "candidates", "imagine_renders
 
 
 def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
-                   methods: tuple[str, ...] = ("activepose", "activepose_paper"), motion: str = "planned") -> list[dict]:
+                   methods: tuple[str, ...] = ("activepose", "activepose_paper"), motion: str = DEFAULT_MOTION) -> list[dict]:
     """Table IV components on ``n`` ambiguous first views per object and method (this process,
     no memo). The NBV cycle is the decision, the move and the new view's estimate (with the
     posterior update where the agent keeps one), end to end: one estimate per cycle (the first
@@ -471,9 +471,34 @@ def bar_chart(path: pathlib.Path, groups: list[str], series: list[str], values: 
     img.save(path)
 
 
+def results_stem(motion: str) -> str:
+    """File stem of a motion mode's tables: ``estimation`` for the env's default motion, else
+    ``estimation_<motion>`` (each mode's Tables I, III and IV, runs and timing stand apart)."""
+    return "estimation" if motion == DEFAULT_MOTION else f"estimation_{motion}"
+
+
+MOTION_TEXT = {"planned": "collision-checked joint paths; a move no clear path reaches is refused",
+               "straight": "straight joint paths, executed even where they cross the manipulation arm or the table"}
+
+
+def _run_motion(run) -> str:
+    """The motion mode of an ``<stem>_runs.json`` entry (a dict; older entries are the provenance
+    text alone, which names ``--motion`` only where it was not the default of its day)."""
+    if isinstance(run, dict):
+        return run["motion"]
+    return "planned" if "--motion planned" in run else "straight"
+
+
+def _run_text(run) -> str:
+    return run["provenance"] if isinstance(run, dict) else run
+
+
 def write_results(records: list[dict], placements: list[str], objects: list[str], timing: list[dict] | None,
-                  out: pathlib.Path, args: argparse.Namespace, prov: str, timing_prov: str = "") -> pathlib.Path:
-    """Tables from every finished trial of ``records`` (all runs into the same jsonl)."""
+                  out: pathlib.Path, args: argparse.Namespace, prov: str, timing_prov: str = "",
+                  stem: str = "estimation") -> pathlib.Path:
+    """Tables from every finished trial of ``records`` (all runs into the same jsonl), written to
+    ``<out>/<stem>.md/.csv`` and ``<stem>_sr.png``."""
+    motion = getattr(args, "motion", DEFAULT_MOTION)
     present = {m for r in records for m in r["methods"]}
     methods = [m for m in LABELS if m in present]
     by = _collect(records, methods)
@@ -532,6 +557,9 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         "- trials: seeds 0.. per (object, placement), the same seeds for every method (paired); finished trials "
         "per (placement, object): " + ", ".join(f"{p}/{o} {n_trials[(p, o)]}" for p in placements for o in objs),
         f"- assessor: {args.assessor}; D435 depth noise on; NBV budget L = 3; M = 12, tau = 0.5, lambda = 0.6",
+        f"- arm motion between views: `{motion}` ({MOTION_TEXT[motion]})"
+        + ("" if motion == DEFAULT_MOTION else f"; the env's default, `{DEFAULT_MOTION}`, is tabulated in "
+           f"{results_stem(DEFAULT_MOTION)}.md"),
         "- placements: high_entropy = an ambiguous first view of a configuration some reachable view resolves; "
         "hidden_feature = one no reachable view resolves (success: right up to the part's symmetry *and* "
         "reported ambiguous); random = any stable pose (SR resolvable: on the trials some reachable view "
@@ -543,7 +571,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         "Confident wrong = wrong and not reported ambiguous. #NBV = executed NBV moves per trial; lost moves = "
         "moves after which the real view gave no valid estimate. Oracle rows: share of trials with a resolving "
         "view among G's candidates around the first view / anywhere reachable. 95% Wilson intervals on the "
-        "average over all objects. PNG: estimation_sr.png.", "",
+        f"average over all objects. PNG: {stem}_sr.png.", "",
         "## Table I: success rate per object and placement", "",
     ])
     text = ""  # the sections after Table I
@@ -556,11 +584,20 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
                  "the other solves; two-sided binomial p)\n\n| against | placement | paired trials | ours only | "
                  "other only | p |\n|---|---|---|---|---|---|\n")
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in st_rows) + "\n"
+    others = [f"{results_stem(m)}.md" for m in MOTION_MODES
+              if m != motion and (out / f"{results_stem(m)}.md").is_file()]
+    elsewhere = f" Other motion modes: {', '.join(others)}." if others else ""
+    if not abl_rows:
+        text += (f"\n## Table III: ablations\n\nNo ablation trials under `{motion}` motion in these records "
+                 f"(`--ablations` or `--methods activepose_memory,...` adds them).{elsewhere}\n")
     if abl_rows:
         text += ("\n## Table III: ablations (all objects pooled; per placement only the (object, seed) trials "
                  "that every row ran, so the rows are paired)\n\n")
         text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
         text += "\n".join("| " + " | ".join(map(str, r)) + " |" for r in abl_rows) + "\n"
+    if not timing:
+        text += (f"\n## Table IV: runtime\n\nNot measured under `{motion}` motion (`--trials 0 --timing N` "
+                 f"measures it).{elsewhere}\n")
     if timing:
         keys = list(TIMING_KEYS) + ["arm_motion_step", "sim_motion_s", "nbv_cycle", "refine"]
         text += ("\n## Table IV: runtime (medians, ms; this machine, 2 cores; `--timing` views of the high-entropy "
@@ -581,9 +618,9 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
             text += f"| {r['object']} | {LABELS.get(r.get('method', 'activepose_paper'), r.get('method'))} | " \
                     f"{r['n']} | " + " | ".join(
                         f"{r.get(k, float('nan')):.{2 if k == 'sim_motion_s' else 0}f}" for k in keys) + " |\n"
-    _, md = write_table("estimation", header, rows, intro, out, sections=[text] if text else [])
+    _, md = write_table(stem, header, rows, intro, out, sections=[text] if text else [])
     if values:
-        bar_chart(out / "estimation_sr.png", placements, main_methods, values, cis,
+        bar_chart(out / f"{stem}_sr.png", placements, main_methods, values, cis,
                   "Estimation SR by placement (95% CI), " + ", ".join(objs))
     return md
 
@@ -598,7 +635,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--assessor", default="embedded", choices=["embedded", "vlm"])
-    ap.add_argument("--motion", default="planned", choices=list(MOTION_MODES),
+    ap.add_argument("--motion", default=DEFAULT_MOTION, choices=list(MOTION_MODES),
                     help="the env's joint paths (ActivePose/Estimation-v0's motion); trials of each mode are "
                          "resumed and tabulated apart, also in one --out directory")
     ap.add_argument("--timing", type=int, default=0, help="measure Table IV on this many ambiguous views per object")
@@ -644,17 +681,19 @@ def main(argv: list[str] | None = None) -> None:
                     + (f"|{args.motion}" if args.motion != "straight" else ""))
     jobs = [j for j in jobs if j["methods"]]
     args.out.mkdir(parents=True, exist_ok=True)
-    runs_path = args.out / "estimation_runs.json"
-    runs = json.loads(runs_path.read_text()) if runs_path.is_file() else []
+    stem = results_stem(args.motion)
+    runs_path = args.out / f"{stem}_runs.json"
+    runs = [r for r in (json.loads(runs_path.read_text()) if runs_path.is_file() else [])
+            if _run_motion(r) == args.motion]
     if jobs:
-        runs.append(prov)
+        runs.append({"motion": args.motion, "provenance": prov})
         runs_path.write_text(json.dumps(runs, indent=1))
     run_trials(jobs, run_trial, out_jsonl, workers=args.workers, label="estimation trials", backend=args.backend,
                address=args.address)
     records = [r for r in (current_record(x) for x in load_done(out_jsonl).values()) if r is not None
                and r["assessor"] == args.assessor and _motion(r) == args.motion
                and r["object"] in {object_label(o) for o in objects} and r["placement"] in placements]
-    timing_path = args.out / "estimation_timing.json"
+    timing_path = args.out / f"{stem}_timing.json"
     if args.timing:
         timing = measure_timing(objects, args.timing, 10_000 + args.seed, args.assessor, motion=args.motion)
         timing_path.write_text(json.dumps({"provenance": prov, "rows": timing}, indent=1))
@@ -666,8 +705,8 @@ def main(argv: list[str] | None = None) -> None:
         timing, timing_prov = None, ""
     md = write_results(records, placements, objects, timing, args.out, args,
                        "\n".join(["Runs that produced these trials (each appends to estimation_trials.jsonl):", ""]
-                                 + [r.replace("\n", "\n  ").replace("- command", "- command", 1) for r in runs])
-                       if runs else prov, timing_prov)
+                                 + [_run_text(r).replace("\n", "\n  ") for r in runs])
+                       if runs else prov, timing_prov, stem=stem)
     print(md.read_text())
 
 

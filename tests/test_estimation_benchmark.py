@@ -88,7 +88,8 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
 @pytest.mark.timeout(600)
 def test_trials_of_another_motion_mode_are_kept_apart(tmp_path):
     """``--motion straight`` in a directory that holds trials of the default planned motion runs its
-    own trials and tabulates only those; the planned ones stay and are not counted as done."""
+    own trials and tabulates only those, in its own files (tables, runs); the planned ones stay,
+    are not counted as done, and their tables are left as they were."""
     out = tmp_path / "res"
     env = dict(os.environ)
     for extra in ([], ["--motion", "straight"]):
@@ -97,4 +98,12 @@ def test_trials_of_another_motion_mode_are_kept_apart(tmp_path):
     recs = _records(out / "estimation_trials.jsonl")
     assert sorted(r.get("motion", "straight") for r in recs) == ["planned", "straight"]
     assert len({r["key"] for r in recs}) == 2
-    assert "random/peg 1" in (out / "estimation.md").read_text()
+    planned_md = (out / "estimation.md").read_text()
+    straight_md = (out / "estimation_straight.md").read_text()
+    assert "random/peg 1" in planned_md and "random/peg 1" in straight_md
+    assert "arm motion between views: `planned`" in planned_md
+    assert "arm motion between views: `straight`" in straight_md and "estimation.md" in straight_md
+    for stem, motion in (("estimation", "planned"), ("estimation_straight", "straight")):
+        runs = json.loads((out / f"{stem}_runs.json").read_text())
+        assert [r["motion"] for r in runs] == [motion], runs
+        assert ("--motion straight" in runs[0]["provenance"]) == (motion == "straight")

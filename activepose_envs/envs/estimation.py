@@ -72,6 +72,8 @@ from ..workcell import Workcell, WorkcellConfig, compile_workcell
 
 #: ``EstimationEnv(motion=...)``: how a move's joint path is made (module docstring)
 MOTION_MODES = ("straight", "planned")
+#: The default ``motion``: collision-checked joint paths
+DEFAULT_MOTION = "planned"
 
 SUCCESS_TRANS_TOL = 0.005  # metres
 SUCCESS_ROT_TOL_DEG = 5.0
@@ -112,7 +114,7 @@ class EstimationEnv(gym.Env):
         ik_config: IKConfig | None = None,
         noise_config: D435NoiseConfig | None = None,
         report_resolvable: bool = False,
-        motion: str = "planned",
+        motion: str = DEFAULT_MOTION,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
