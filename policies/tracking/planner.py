@@ -26,9 +26,11 @@ loses the part although clear, reachable views exist. This demonstrator plans in
   planned position ``lookahead`` ahead (the expert's ``aim="swing"``), each step capped in
   translation and rotation; the env's IK executes the flange target within the joint velocity limits.
 
-Its cost is one plan per ``replan_every`` steps (65 options x 4 instants of ray casts, no IK;
-~38 ms): 16 ms of planning per control step, recording at about 5x real time on these two cores
-(``benchmarks.tracking --methods planner`` reports the policy time per step).
+Its cost is one plan per ``replan_every`` steps (65 options x 4 instants of ray casts, no IK):
+16 ms of planning per control step and recording at about 5x real time on a 2-core machine where
+the shipped tracker's inference takes 29 ms; 42 ms per step on a 2-core machine about 4x slower
+(``benchmarks.tracking --methods planner`` reports the policy time per step; the measurements are
+in ``docs/experiments/tracking.md``).
 """
 
 from __future__ import annotations
