@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .insertion import SOCKET_CENTRE_HEIGHT, SeatState, SocketFixture, contact_force, relative_error, table_grasp
-from .kinematics import ArmIK, CameraIK, IKResult
+from .kinematics import ArmIK, CameraIK, IKResult, geom_label
 from .objects.library import peg_pose_in_socket
 from .trajectory import JointTrajectory, follow
 from .visibility import VisibilityModel
@@ -94,6 +94,7 @@ class HandoverPlanner:
         self.T_world_mbase = workcell.T_world_base("manip")
         self.hand_body = int(self.model.site_bodyid[self.ids.tcp_site])
         self._scratch: mujoco.MjData | None = None
+        self._sensing_labels: set[str] | None = None  # geom labels of the sensing arm (IKResult.contacts)
 
     # ------------------------------------------------------------------ poses
     def T_world_obj(self) -> NDArray:
@@ -272,7 +273,8 @@ class HandoverPlanner:
         estimated peg and the socket's nominal pose. The view looks from the side the
         fingers will face at the insertion (the hand is horizontal there: seen from behind
         it, it would hide the peg), 45 deg up, or the nearest reachable azimuth. An estimate
-        with no top-down grasp (a standing peg) gets no survey: the camera stays."""
+        with no top-down grasp (a standing peg) gets no survey: the camera stays. The camera goes
+        there along a clear joint path only (:meth:`sensing_route`)."""
         ids = self.ids
         try:
             T_tcp = table_grasp(T_world_est, self.T_world_mbase[:2, 3])
@@ -292,18 +294,62 @@ class HandoverPlanner:
             d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             res = self.camera_ik.solve(self.T_base_world @ look_at(mid + self.config.survey_standoff * d, mid),
                                        self.data.qpos)
-            if res.feasible:
-                traj = JointTrajectory.plan(np.vstack([self.data.qpos[ids.sensing_qpos], res.q]))
-                follow(self.model, self.data, traj, ids.sensing_qpos, ids.sensing_act, None, settle_time=0.2)
-                return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg)"
-        return "no feasible survey view (the camera stays)"
+            route = self.sensing_route(self.data.qpos[ids.sensing_qpos].copy(), res.q) if res.feasible else None
+            if route is not None:  # a view whose joint path would push through the other arm is passed over
+                self.move_sensing(route)
+                return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg{', via home' if len(route) > 2 else ''})"
+        return "no feasible survey view with a clear path (the camera stays)"
+
+    def sensing_route(self, q0: NDArray, q1: NDArray) -> list[NDArray] | None:
+        """Collision-free joint waypoints of the sensing arm from ``q0`` to ``q1``: the straight
+        path, else one through its home posture (as ``Estimation-v0``'s planned motion), else
+        ``None``."""
+        if self.sensing_path_free(q0, q1):
+            return [q0, q1]
+        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
+        if self.sensing_path_free(q0, q_home) and self.sensing_path_free(q_home, q1):
+            return [q0, q_home, q1]
+        return None
+
+    def park_camera(self) -> bool:
+        """Move the sensing arm to its home posture along a clear joint path; ``False`` (and no
+        motion) when it is there already or that path is blocked."""
+        q_now = self.data.qpos[self.ids.sensing_qpos].copy()
+        q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
+        if np.allclose(q_now, q_home, atol=1e-3) or not self.sensing_path_free(q_now, q_home):
+            return False
+        self.move_sensing([q_now, q_home])
+        return True
+
+    def _camera_in_the_way(self, res: IKResult) -> bool:
+        """Whether a failed manipulation-arm IK ended in contact with the sensing arm."""
+        if self._sensing_labels is None:
+            self._sensing_labels = {geom_label(self.model, g) for g in self.camera_ik.arm_geoms}
+        return not res.feasible and any(a in self._sensing_labels or b in self._sensing_labels for a, b in res.contacts)
+
+    def _grasp_joints(self, T_tcp: NDArray) -> tuple[list[NDArray] | None, IKResult | None]:
+        """The manipulation arm's pre-grasp and grasp joints for the TCP pose ``T_tcp`` (world),
+        or ``(None, the failed IK result)``."""
+        T_mb_w = invert(self.T_world_mbase)
+        q = self.data.qpos.copy()
+        path = []
+        for dz in (self.config.pregrasp_height, 0.0):
+            T = T_tcp.copy()
+            T[2, 3] += dz
+            res = self.manip_ik.solve(T_mb_w @ T, q)
+            if not res.feasible:
+                return None, res
+            q[self.ids.manip_qpos[:7]] = res.q
+            path.append(res.q)
+        return path, None
 
     def grasp(self, T_world_est: NDArray) -> dict[str, Any]:
         """Pick the peg from its estimated pose ``T_world_est``: pre-grasp, descend, close the
         fingers, weld the peg at the pose they hold it in, lift. Returns the record: ``ok``,
         ``reason`` (when not ok), ``finger_width_mm``, ``grasp_error_mm`` / ``grasp_error_deg``
         (the peg in the hand vs the planned grasp), ``lifted_mm``, ``wrong_pose`` (off the plan
-        by more than ``config.grasp_tol``)."""
+        by more than ``config.grasp_tol``), ``camera_parked`` (the sensing arm's posture blocked
+        the grasp's or the lift's IK, so it was moved home first, :meth:`park_camera`)."""
         cfg, ids = self.config, self.ids
         rec: dict[str, Any] = {"ok": False}
         try:
@@ -311,18 +357,13 @@ class HandoverPlanner:
         except ValueError as e:
             rec["reason"] = f"no grasp: {e}"
             return rec
-        T_mb_w = invert(self.T_world_mbase)
-        q = self.data.qpos.copy()
-        path = []
-        for dz in (cfg.pregrasp_height, 0.0):
-            T = T_tcp.copy()
-            T[2, 3] += dz
-            res = self.manip_ik.solve(T_mb_w @ T, q)
-            if not res.feasible:
-                rec["reason"] = f"grasp unreachable ({res.reason})"
-                return rec
-            q[ids.manip_qpos[:7]] = res.q
-            path.append(res.q)
+        path, failed = self._grasp_joints(T_tcp)
+        if path is None and self._camera_in_the_way(failed) and self.park_camera():
+            rec["camera_parked"] = True  # the camera's posture (the survey view) was in the hand's way
+            path, failed = self._grasp_joints(T_tcp)
+        if path is None:
+            rec["reason"] = f"grasp unreachable ({failed.reason})"
+            return rec
         self.set_gripper(0.08, 0.2)
         self.follow_manip(path[0])
         self.follow_manip(path[1], speed=0.15)
@@ -342,7 +383,10 @@ class HandoverPlanner:
         self.weld_peg(invert(self.T_world_hand()) @ T_w_obj)
         T = T_tcp.copy()
         T[2, 3] += cfg.lift_height
-        res = self.manip_ik.solve(T_mb_w @ T, self.data.qpos)
+        res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
+        if not res.feasible and self._camera_in_the_way(res) and self.park_camera():
+            rec["camera_parked"] = True  # the camera was in the lift's way
+            res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
         if res.feasible:
             self.follow_manip(res.q, speed=0.3)
         else:

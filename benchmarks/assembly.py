@@ -101,9 +101,13 @@ def _setup(method_name: str, job: dict):
 #: follow collision-checked joint paths (``EstimationEnv(motion="planned")``, the default; before,
 #: a straight joint path could push through the manipulation arm): every method that moves the
 #: camera is rerun; Fixed-View and the oracle, which never move it, keep their version 11 trials.
-RESULTS_VERSION = 16
+#: 17: the camera reaches its survey view along a clear joint path only (a straight move had left
+#: the sensing arm pressed on the manipulation arm: v16 seeds 10 and 63 of the ambiguous start, the
+#: peg did not come up), and a camera in the way of the grasp or the lift is parked at home first
+#: (v16 seed 58): the hand-over of every method changed, so all are rerun.
+RESULTS_VERSION = 17
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
-METHOD_VERSIONS: dict[str, int] = {"fixed_view+world_camera": 11, "fixed_view+pose_servo": 11, "oracle+pose_servo": 11}
+METHOD_VERSIONS: dict[str, int] = {}
 
 
 def version_of(method: str) -> int:
@@ -183,10 +187,14 @@ def summarise(results: list[dict], methods: list[str]) -> tuple[list[str], list[
                      sum(r["wall_s"] for r in rs) / len(rs)])
         for r in sorted(rs, key=lambda r: r["seed"]):
             if not r["is_success"]:
-                extra = f" (insertion: {r['insertion_outcome']})" if r.get("insertion_outcome") else ""
+                why = [f"insertion: {r['insertion_outcome']}"] if r.get("insertion_outcome") not in (
+                    None, r["failure_cause"]) else []
+                why += [r["grasp_reason"]] if r.get("grasp_reason") else []
+                extra = f" ({'; '.join(why)})" if why else ""
+                g_deg = r.get("grasp_error_deg")
                 failures.append(f"| {label} | {r['seed']} | {r['failure_cause']}{extra} | "
                                 f"{'yes' if r['estimation_success'] else 'no'} | "
-                                f"{(r.get('grasp_error_deg') or 0):.1f} | {r['seat']['insertion_mm']:.1f} | "
+                                f"{'-' if g_deg is None else f'{g_deg:.1f}'} | {r['seat']['insertion_mm']:.1f} | "
                                 f"{'yes' if r['socket_in_world_view'] else 'no'} |")
     return header, rows, failures
 

@@ -71,16 +71,13 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     assert set(current_record(mixed)["methods"]) == {"fixed_view"}
     fresh = {"version": RESULTS_VERSION, "methods": {"activepose": {"version": est_version_of("activepose")}}}
     assert current_record(fresh) == fresh
-    # Table V: version 12 (the assessor's geometry stage) reruns the methods whose estimation asks
-    # the assessor; those that never ask it (Fixed-View, the oracle) keep their version 11 trials
+    # Table V: version 17 (the hand-over's camera paths and parking) reruns every method: none
+    # carries an earlier version's trials; a carried method keeps the version it names
     from benchmarks import assembly
 
-    # 16: the estimate phase's moves follow planned joint paths: every method that moves the camera
-    # reruns; those that never move it keep their version 11 trials
-    assert ASM_V == 16
-    for moving in ("activepose", "activepose_paper", "random_nbv+pose_servo", "activepose_cnn", "activepose_stopH"):
-        assert version_of(moving) == ASM_V
-    assert version_of("fixed_view+pose_servo") == version_of("oracle+pose_servo") == 11 < ASM_V
+    assert ASM_V == 17
+    for m in ("activepose", "activepose_paper", "random_nbv+pose_servo", "fixed_view+pose_servo", "oracle+pose_servo"):
+        assert version_of(m) == ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
     assert version_of("fixed_view+pose_servo") == 4 and version_of("activepose") == ASM_V
 

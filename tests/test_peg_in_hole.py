@@ -11,8 +11,8 @@ import pytest
 import activepose_envs  # noqa: F401
 from activepose_envs.envs.estimation import action_from_poses
 from activepose_envs.envs.peg_in_hole import FAILURE_CAUSES, EstimationPhase, PegInHoleConfig
-from activepose_envs.geometry import axis_angle_to_matrix, invert, make_pose
-from activepose_envs.insertion import SeatTolerance, SocketFixture, add_socket, seat_state
+from activepose_envs.geometry import axis_angle_to_matrix, invert, look_at, make_pose
+from activepose_envs.insertion import SeatTolerance, SocketFixture, add_socket, seat_state, table_grasp
 from activepose_envs.objects import resolve_object
 from activepose_envs.objects.library import SOCKET_DEPTH, peg_pose_in_socket
 from activepose_envs.workcell import compile_workcell
@@ -173,6 +173,44 @@ def test_failure_cause_is_recorded_for_a_missed_grasp(env):
     assert terminated and not info["is_success"]
     assert info["failure_cause"] in FAILURE_CAUSES and info["failure_cause"] == "wrong grasp pose"
     assert not info["grasp"]["ok"]
+
+
+def test_a_camera_in_the_hands_way_is_parked_at_home_before_the_grasp(env):
+    """The sensing arm can end its views where the top-down grasp's hand must go (here: the wrist
+    camera 10 cm over the grasp point, its link 6 in the hand's path). The grasp's IK then fails
+    on that contact; the planner parks the camera at home along a clear path and grasps."""
+    env.reset(seed=SEED)
+    e = env.unwrapped
+    pl = e.planner
+    T_w_obj = e.T_world_obj()
+    T_tcp = table_grasp(T_w_obj, pl.T_world_mbase[:2, 3])
+    eye = T_tcp[:3, 3] + [0.0, 0.03, 0.10]
+    res = pl.camera_ik.solve(e.T_base_world @ look_at(eye, T_w_obj[:3, 3]), e.data.qpos)
+    assert res.feasible, res.reason
+    route = pl.sensing_route(e.data.qpos[e.ids.sensing_qpos].copy(), res.q)
+    assert route is not None
+    pl.move_sensing(route)
+    path, failed = pl._grasp_joints(T_tcp)
+    assert path is None and pl._camera_in_the_way(failed), "the set-up no longer blocks the grasp"
+    rec = pl.grasp(T_w_obj)
+    assert rec["ok"] and rec["camera_parked"] and not rec["wrong_pose"], rec
+    q_home = np.asarray(e.workcell.config.sensing_home)
+    assert np.allclose(e.data.qpos[e.ids.sensing_qpos], q_home, atol=0.05)
+
+
+def test_the_camera_never_takes_a_path_through_the_other_arm(env):
+    """:meth:`HandoverPlanner.sensing_route` (the survey view's path): the straight joint path when
+    it is clear; a posture that touches the manipulation arm and the table (where a straight
+    survey move once left link 5 pressed on the other arm's link 2) is no route's end."""
+    env.reset(seed=SEED)
+    e = env.unwrapped
+    pl = e.planner
+    q0 = e.data.qpos[e.ids.sensing_qpos].copy()
+    q_free = q0 + np.array([0.1, -0.1, 0.0, 0.1, 0.0, 0.0, 0.1])
+    assert pl.sensing_route(q0, q_free) is not None and len(pl.sensing_route(q0, q_free)) == 2
+    q_touching = np.array([-2.15, 1.57, 1.24, -1.6, -1.75, 1.54, 1.49])
+    assert not pl.sensing_path_free(q0, q_touching)
+    assert pl.sensing_route(q0, q_touching) is None
 
 
 def test_estimation_phase_hands_over_like_estimation_v0(env):
