@@ -18,7 +18,9 @@ approaches, closes its fingers on the peg with real finger contacts, and once th
 it switches on the hand-object weld at the relative pose the fingers produced (the
 Franka hand's 70 N grip does not slip at insertion forces; soft-contact friction grips
 in MuJoCo creep, which would add an artefact the real task does not have), then lifts.
-The wrist camera first parks out of the way; after the lift it moves (along a
+The wrist camera first moves out of the way to a survey view of the peg and the socket (along
+a clear joint path, straight or through its home posture; where the grasp's or the lift's IK
+still ends on it, it is parked at home first); after the lift it moves (along a
 collision-free joint path) to the view that best sees the peg past the hand and the
 socket at the hover pose, and the arm carries the peg upright to that hover pose over the
 socket's *nominal* pose (open loop, planned from the estimate; the insertion closes the
