@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .insertion import SOCKET_CENTRE_HEIGHT, SeatState, SocketFixture, contact_force, relative_error, table_grasp
-from .kinematics import ArmIK, CameraIK, IKResult, geom_label
+from .kinematics import ArmIK, CameraIK, IKResult
 from .objects.library import peg_pose_in_socket
 from .trajectory import JointTrajectory, follow
 from .visibility import VisibilityModel
@@ -94,7 +94,6 @@ class HandoverPlanner:
         self.T_world_mbase = workcell.T_world_base("manip")
         self.hand_body = int(self.model.site_bodyid[self.ids.tcp_site])
         self._scratch: mujoco.MjData | None = None
-        self._sensing_labels: set[str] | None = None  # geom labels of the sensing arm (IKResult.contacts)
 
     # ------------------------------------------------------------------ poses
     def T_world_obj(self) -> NDArray:
@@ -321,12 +320,6 @@ class HandoverPlanner:
         self.move_sensing([q_now, q_home])
         return True
 
-    def _camera_in_the_way(self, res: IKResult) -> bool:
-        """Whether a failed manipulation-arm IK ended in contact with the sensing arm."""
-        if self._sensing_labels is None:
-            self._sensing_labels = {geom_label(self.model, g) for g in self.camera_ik.arm_geoms}
-        return not res.feasible and any(a in self._sensing_labels or b in self._sensing_labels for a, b in res.contacts)
-
     def _grasp_joints(self, T_tcp: NDArray) -> tuple[list[NDArray] | None, IKResult | None]:
         """The manipulation arm's pre-grasp and grasp joints for the TCP pose ``T_tcp`` (world),
         or ``(None, the failed IK result)``."""
@@ -348,8 +341,9 @@ class HandoverPlanner:
         fingers, weld the peg at the pose they hold it in, lift. Returns the record: ``ok``,
         ``reason`` (when not ok), ``finger_width_mm``, ``grasp_error_mm`` / ``grasp_error_deg``
         (the peg in the hand vs the planned grasp), ``lifted_mm``, ``wrong_pose`` (off the plan
-        by more than ``config.grasp_tol``), ``camera_parked`` (the sensing arm's posture blocked
-        the grasp's or the lift's IK, so it was moved home first, :meth:`park_camera`)."""
+        by more than ``config.grasp_tol``), ``camera_parked`` (the grasp's or the lift's IK failed
+        with the sensing arm elsewhere, so it was moved home, :meth:`park_camera`, and the IK
+        tried again)."""
         cfg, ids = self.config, self.ids
         rec: dict[str, Any] = {"ok": False}
         try:
@@ -358,8 +352,10 @@ class HandoverPlanner:
             rec["reason"] = f"no grasp: {e}"
             return rec
         path, failed = self._grasp_joints(T_tcp)
-        if path is None and self._camera_in_the_way(failed) and self.park_camera():
-            rec["camera_parked"] = True  # the camera's posture (the survey view) was in the hand's way
+        if path is None and self.park_camera():
+            # the camera's posture (the survey view) may be in the hand's way, touching it or
+            # close enough that the IK's collision avoidance stalls: the grasp is tried again
+            rec["camera_parked"] = True
             path, failed = self._grasp_joints(T_tcp)
         if path is None:
             rec["reason"] = f"grasp unreachable ({failed.reason})"
@@ -384,7 +380,7 @@ class HandoverPlanner:
         T = T_tcp.copy()
         T[2, 3] += cfg.lift_height
         res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
-        if not res.feasible and self._camera_in_the_way(res) and self.park_camera():
+        if not res.feasible and self.park_camera():
             rec["camera_parked"] = True  # the camera was in the lift's way
             res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
         if res.feasible:

@@ -103,8 +103,8 @@ def _setup(method_name: str, job: dict):
 #: camera is rerun; Fixed-View and the oracle, which never move it, keep their version 11 trials.
 #: 17: the camera reaches its survey view along a clear joint path only (a straight move had left
 #: the sensing arm pressed on the manipulation arm: v16 seeds 10 and 63 of the ambiguous start, the
-#: peg did not come up), and a camera in the way of the grasp or the lift is parked at home first
-#: (v16 seed 58): the hand-over of every method changed, so all are rerun.
+#: peg did not come up), and a grasp or lift whose IK fails is tried again with the camera parked
+#: at home (v16 seed 58): the hand-over of every method changed, so all are rerun.
 RESULTS_VERSION = 17
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}

@@ -336,8 +336,11 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
     from activepose_envs.perception import RenderCompareEstimator
     from policies.estimation import make_agent
 
+    from activepose_envs.progress import progress_bar
+
     rows = []
     pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    bar = progress_bar(len(objects) * len(methods) * n, "Table IV timing", unit="cycle")
     for obj in objects:
         part = resolve_object(obj)
         est = RenderCompareEstimator(part)
@@ -371,11 +374,13 @@ def measure_timing(objects: list[str], n: int, seed: int, assessor_kind: str,
                 rec["nbv_cycle"].append((t2 - t0) * 1e3 - first_view_ms + new_view_ms)
                 if "refine" in tm:
                     rec["refine"].append(tm["refine"])
+                bar.update(1)
             agent.close()
             rows.append(_timing_row(object_label(obj), method, rec))
             for k, v in rec.items():
                 pooled[method][k].extend(v)
         env.close()
+    bar.close()
     # every measured cycle of every part together
     rows += [_timing_row("all parts", method, pooled[method]) for method in methods if pooled[method]]
     return rows

@@ -178,7 +178,7 @@ def test_failure_cause_is_recorded_for_a_missed_grasp(env):
 def test_a_camera_in_the_hands_way_is_parked_at_home_before_the_grasp(env):
     """The sensing arm can end its views where the top-down grasp's hand must go (here: the wrist
     camera 10 cm over the grasp point, its link 6 in the hand's path). The grasp's IK then fails
-    on that contact; the planner parks the camera at home along a clear path and grasps."""
+    on that contact; the planner parks the camera at home along a clear path and tries again."""
     env.reset(seed=SEED)
     e = env.unwrapped
     pl = e.planner
@@ -191,7 +191,8 @@ def test_a_camera_in_the_hands_way_is_parked_at_home_before_the_grasp(env):
     assert route is not None
     pl.move_sensing(route)
     path, failed = pl._grasp_joints(T_tcp)
-    assert path is None and pl._camera_in_the_way(failed), "the set-up no longer blocks the grasp"
+    assert path is None and any(a.startswith("sensing/") or b.startswith("sensing/") for a, b in failed.contacts), \
+        "the set-up no longer blocks the grasp"
     rec = pl.grasp(T_w_obj)
     assert rec["ok"] and rec["camera_parked"] and not rec["wrong_pose"], rec
     q_home = np.asarray(e.workcell.config.sensing_home)
