@@ -371,11 +371,11 @@ class ArmIK:
             if g1 in self._ignore or g2 in self._ignore:
                 continue
             if (g1 in self.arm_geoms or g2 in self.arm_geoms) and c.dist < 0:
-                out.append((geom_label(m, g1), geom_label(m, g2)))
+                out.append((_geom_label(m, g1), _geom_label(m, g2)))
         return out
 
 
-def geom_label(model: mujoco.MjModel, g: int) -> str:
+def _geom_label(model: mujoco.MjModel, g: int) -> str:
     """A geom's name, or ``<body>/geom<id>`` for an unnamed one (the labels of ``IKResult.contacts``)."""
     name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
     if name:

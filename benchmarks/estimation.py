@@ -595,7 +595,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
     if not abl_rows:
         text += (f"\n## Table III: ablations\n\nNo ablation trials under `{motion}` motion in these records "
                  f"(`--ablations` or `--methods activepose_memory,...` adds them).{elsewhere}\n")
-    if abl_rows:
+    else:
         text += ("\n## Table III: ablations (all objects pooled; per placement only the (object, seed) trials "
                  "that every row ran, so the rows are paired)\n\n")
         text += "| method | placement | trials | SR [95% CI] | #NBV | env-refused moves |\n|---|---|---|---|---|---|\n"
@@ -603,7 +603,7 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
     if not timing:
         text += (f"\n## Table IV: runtime\n\nNot measured under `{motion}` motion (`--trials 0 --timing N` "
                  f"measures it).{elsewhere}\n")
-    if timing:
+    else:
         keys = list(TIMING_KEYS) + ["arm_motion_step", "sim_motion_s", "nbv_cycle", "refine"]
         text += ("\n## Table IV: runtime (medians, ms; this machine, 2 cores; `--timing` views of the high-entropy "
                  "placement)\n\nestimate = estimator on one 640x480 view; assess = one assessor call (1 crop); "
