@@ -35,6 +35,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from .contacts import contact_arrays, geom_mask
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .insertion import SOCKET_CENTRE_HEIGHT, SeatState, SocketFixture, contact_force, relative_error, table_grasp
 from .kinematics import ArmIK, CameraIK, IKResult
@@ -175,9 +176,9 @@ class HandoverPlanner:
         if self._scratch is None:
             self._scratch = mujoco.MjData(self.model)
         d = self._scratch
-        arm = self.camera_ik.arm_geoms if arm_name == "sensing" else self.manip_ik.arm_geoms
+        arm = geom_mask(self.model, self.camera_ik.arm_geoms if arm_name == "sensing" else self.manip_ik.arm_geoms)
         adr = self.ids.sensing_qpos if arm_name == "sensing" else self.ids.manip_qpos[:7]
-        ignore = set(self.ids.object_geoms.tolist()) if arm_name == "manip" else set()
+        ignore = geom_mask(self.model, self.ids.object_geoms.tolist() if arm_name == "manip" else ())
         T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
         for s in np.linspace(0.0, 1.0, n)[1:]:
@@ -190,14 +191,12 @@ class HandoverPlanner:
                 _set_free_joint(d.qpos, self.ids.object_qpos, T)
             d.mocap_pos[:], d.mocap_quat[:] = self.data.mocap_pos, self.data.mocap_quat
             d.eq_active[:] = self.data.eq_active
-            mujoco.mj_forward(self.model, d)
-            for i in range(d.ncon):
-                c = d.contact[i]
-                g1, g2 = int(c.geom1), int(c.geom2)
-                if g1 in ignore or g2 in ignore:
-                    continue
-                if ((g1 in arm) != (g2 in arm)) and c.dist < 0.0:
-                    return False
+            # contacts need the geoms' poses only (kinematics, then collision)
+            mujoco.mj_kinematics(self.model, d)
+            mujoco.mj_collision(self.model, d)
+            g1, g2, dist = contact_arrays(d)
+            if np.any((arm[g1] != arm[g2]) & ~(ignore[g1] | ignore[g2]) & (dist < 0.0)):
+                return False
         return True
 
     def pose_arm_with_peg(self, q_manip: NDArray, T_hand_obj: NDArray) -> None:

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from .contacts import contact_arrays, geom_mask
 from .geometry import invert, pose_error
 from .workcell import ARM_JOINTS, MANIP, SENSING, Workcell
 
@@ -106,6 +107,7 @@ class ArmIK:
         others = [g for g in self._obstacle_geoms(arm_geoms) if g not in self._ignore]
         #: Collision geoms of the moving arm (with its camera or hand).
         self.arm_geoms: set[int] = set(arm_geoms)
+        self._contact_masks: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None = None  # (arm, ignored)
         self._arm_geom_list = list(arm_geoms)
         self._collision_limit = mink.CollisionAvoidanceLimit(
             model,
@@ -332,7 +334,10 @@ class ArmIK:
         for s in np.linspace(0.0, 1.0, max(2, int(steps)))[1:]:
             d.qpos[:] = q0
             d.qpos[self._qadr] = a0 + s * (a1 - a0)
-            mujoco.mj_fwdPosition(m, d)
+            # contacts need the geoms' poses only: kinematics and collision, not the rest of
+            # mj_fwdPosition (inertia, constraints), which cost ~3x as much here
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
             contacts = self._arm_contacts(d)
             if contacts:
                 return contacts
@@ -362,17 +367,16 @@ class ArmIK:
 
     def _arm_contacts(self, d: mujoco.MjData | None = None) -> list[tuple[str, str]]:
         d, m = (self._data if d is None else d), self.model
-        out = []
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            # The arm against anything else, and against itself (MuJoCo already filters
-            # parent-child pairs and the Menagerie's explicit excludes).
-            if g1 in self._ignore or g2 in self._ignore:
-                continue
-            if (g1 in self.arm_geoms or g2 in self.arm_geoms) and c.dist < 0:
-                out.append((_geom_label(m, g1), _geom_label(m, g2)))
-        return out
+        if not d.ncon:
+            return []
+        if self._contact_masks is None:
+            self._contact_masks = (geom_mask(m, self.arm_geoms), geom_mask(m, self._ignore))
+        arm, ignore = self._contact_masks
+        g1, g2, dist = contact_arrays(d)
+        # The arm against anything else, and against itself (MuJoCo already filters
+        # parent-child pairs and the Menagerie's explicit excludes).
+        hit = (arm[g1] | arm[g2]) & ~(ignore[g1] | ignore[g2]) & (dist < 0)
+        return [(_geom_label(m, a), _geom_label(m, b)) for a, b in zip(g1[hit].tolist(), g2[hit].tolist())]
 
 
 def _geom_label(model: mujoco.MjModel, g: int) -> str:

@@ -15,6 +15,8 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from .contacts import contact_arrays, geom_mask
+
 #: Franka Panda joint velocity limits (rad/s), from Franka's datasheet.
 PANDA_MAX_VELOCITY = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
 
@@ -90,14 +92,14 @@ def follow(
     dt = model.opt.timestep
     n = int(np.ceil((trajectory.duration + settle_time) / dt))
     contacts: set[tuple[int, int]] = set()
+    watch = geom_mask(model, watch_geoms) if watch_geoms else None
     for k in range(n):
         data.ctrl[act_ids] = trajectory((k + 1) * dt)
         mujoco.mj_step(model, data)
-        if watch_geoms:
-            for i in range(data.ncon):
-                c = data.contact[i]
-                g1, g2 = int(c.geom1), int(c.geom2)
-                if (g1 in watch_geoms) != (g2 in watch_geoms) and c.dist < -1e-3:
-                    contacts.add((g1, g2))
+        if watch is not None and data.ncon:
+            g1, g2, dist = contact_arrays(data)
+            hit = (watch[g1] != watch[g2]) & (dist < -1e-3)
+            if hit.any():
+                contacts.update(zip(g1[hit].tolist(), g2[hit].tolist()))
     err = float(np.max(np.abs(data.qpos[qpos_adr] - trajectory.waypoints[-1])))
     return FollowResult(err, n, n * dt, contacts)

@@ -275,3 +275,31 @@ def test_path_contacts_find_what_the_executed_joint_path_hits(box_workcell, ik):
     assert ik.path_contacts(data.qpos, clear) == []
     # the model's own state is not changed by the check
     assert np.array_equal(data.qpos[wc.ids.sensing_qpos], q_home)
+
+
+def test_contact_selection_matches_mujocos_contact_list(box_workcell, ik):
+    """The array contact query (what the path checks and the trajectory follower use) selects
+    exactly the contacts a loop over ``data.contact`` does, and a bad geom id is refused."""
+    from activepose_envs.contacts import contact_arrays, geom_mask
+
+    wc = box_workcell
+    m = wc.model
+    data = wc.make_data()
+    rng = np.random.default_rng(3)
+    arm = geom_mask(m, ik.arm_geoms)
+    assert arm.shape == (m.ngeom + 1,) and not arm[-1]  # id -1 (no geom) reads False
+    n_hits = 0
+    for _ in range(60):
+        data.qpos[wc.ids.sensing_qpos] = rng.uniform(ik.joint_lower, ik.joint_upper)
+        mujoco.mj_kinematics(m, data)
+        mujoco.mj_collision(m, data)
+        g1, g2, dist = contact_arrays(data)
+        assert len(g1) == data.ncon
+        expect = [(int(c.geom1), int(c.geom2)) for c in (data.contact[i] for i in range(data.ncon))
+                  if (int(c.geom1) in ik.arm_geoms) != (int(c.geom2) in ik.arm_geoms) and c.dist < 0]
+        hit = (arm[g1] != arm[g2]) & (dist < 0)
+        assert list(zip(g1[hit].tolist(), g2[hit].tolist())) == expect
+        n_hits += bool(expect)
+    assert n_hits > 0  # some random configurations do touch the cell
+    with pytest.raises(ValueError, match="geom ids"):
+        geom_mask(m, [m.ngeom])
