@@ -204,8 +204,11 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: executes that path and stops where the arm is blocked) and reports every move as unresolved.
 #: 8: the default agent's G samples the whole hemisphere (``candidate_sampling="hemisphere"``).
 #: 9: the default agent refines its posterior before it stops (``refine_before_stop``) and its G
-#: screens poses out of reach (``candidate_screening``).
-METHOD_VERSIONS: dict[str, int] = {"activepose": 9, "activepose_posterior_nbv": 7, "activepose_cone": 9}
+#: screens poses out of reach (``candidate_screening``). 10 (8 for the posterior-NBV ablation):
+#: when every candidate of a draw scores as unseen, G draws again and the agent stops rather than
+#: move where it predicts to see nothing (``redraw_unseen``; v9 keyed shaft high-entropy seed 0
+#: chose such a view and had six moves refused).
+METHOD_VERSIONS: dict[str, int] = {"activepose": 10, "activepose_posterior_nbv": 8, "activepose_cone": 10}
 
 
 def version_of(method: str) -> int:

@@ -251,3 +251,32 @@ def test_path_check_follows_the_envs_motion_planning(setup):
     assert not agent._path_blocked(q_now, q)
     agent.reset(obs, {})  # an env that does not say: the straight path
     assert agent._path_blocked(q_now, q)
+
+
+@pytest.mark.parametrize("redraws", [2, 0])
+def test_agent_never_moves_where_it_predicts_to_see_nothing(setup, redraws):
+    """When every candidate of G's draw scores as unseen, the default agent draws again
+    (``redraw_unseen`` times) and then stops, reported as ambiguous, instead of moving into a
+    view it predicts shows nothing; with ``redraw_unseen=0`` (Alg. 1) it moves to argmin S anyway.
+    Every direction is barred here as if a move had lost the part from all of them."""
+    part, est, assessor, env = setup
+    agent = ActivePoseAgent(part, assessor, est,
+                            ActivePoseConfig(tau=0.0, lost_view_deg=180.0, redraw_unseen=redraws))
+    obs, info = env.reset(seed=5)
+    agent.reset(obs, info, seed=5)
+    agent._lost_dirs.append(np.array([0.0, 0.0, 1.0]))  # within 180 deg of every direction
+    action = agent.act(obs)
+    v = agent.trace.views[-1]
+    assert v.candidates and all(not c.visible and c.unseen == "lost direction" for c in v.candidates)
+    assert v.redraws == redraws
+    if redraws:
+        assert v.decision == "stop:no_view" and action["stop"] == 1 and action["ambiguous"] == 1
+        obs, _, terminated, _, info = env.step(action)
+        assert terminated and info["reported_ambiguous"] and info["nbv_count"] == 0
+    else:
+        assert v.decision == "move" and action["stop"] == 0
+
+
+def test_config_rejects_a_negative_redraw_count():
+    with pytest.raises(ValueError, match="redraw_unseen"):
+        ActivePoseConfig(redraw_unseen=-1)

@@ -84,7 +84,7 @@ SELECTIONS = ("fusion", "random")
 #: The fields :meth:`ActivePoseConfig.paper` sets: every change of the default agent turned off.
 PAPER_SETTINGS: dict[str, Any] = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0,
                                       max_occluded=1.0, check_path=False, candidate_sampling="cone",
-                                      refine_before_stop=False, candidate_screening=False)
+                                      refine_before_stop=False, candidate_screening=False, redraw_unseen=0)
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,13 @@ class ActivePoseConfig:
     is checked again on the refined posterior), ``posterior``: the posterior's settings. ``candidate_sampling``: where G draws its ``M``
     candidates, ``"hemisphere"`` (default: the whole hemisphere above the table, so the low side
     views that show a feature near the table are among them) or ``"cone"`` (the paper's 50-degree
-    cone around the current view; :meth:`paper`).
+    cone around the current view; :meth:`paper`). ``redraw_unseen``: when every candidate of G's
+    draw scores as unseen (its path blocked, its direction lost before, the part hidden by the
+    robot or out of the image under the hypotheses), G draws again, up to this many times; when
+    no draw has a candidate that would show the part, the agent stops (``"stop:no_view"``,
+    reported as ambiguous) instead of moving where it predicts it will see nothing. A move the
+    env refuses is replaced only by a candidate that would show the part. 0 (:meth:`paper`):
+    Alg. 1's ``argmin S`` over the draw, unseen or not.
     """
 
     K: int = 48
@@ -153,6 +159,7 @@ class ActivePoseConfig:
     max_occluded: float = 0.5
     check_path: bool = True
     refine_before_stop: bool = True
+    redraw_unseen: int = 2
     posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     #: how G samples its M candidates when ``candidates`` is None: "hemisphere" (the whole reachable
@@ -183,6 +190,8 @@ class ActivePoseConfig:
             raise ValueError(f"max_occluded must be in [0, 1], got {self.max_occluded}")
         if self.candidate_sampling not in SAMPLINGS:
             raise ValueError(f"candidate_sampling must be one of {SAMPLINGS}, got {self.candidate_sampling!r}")
+        if self.redraw_unseen < 0:
+            raise ValueError(f"redraw_unseen must be >= 0 (redraws of G), got {self.redraw_unseen}")
         if not 0.0 <= self.stop_posterior_entropy <= 1.0:
             raise ValueError(f"stop_posterior_entropy must be in [0, 1], got {self.stop_posterior_entropy}")
 
@@ -222,11 +231,14 @@ class ViewRecord:
     T_base_obj: NDArray[np.float64] | None  # the estimate (None: no valid estimate)
     entropy: float
     p_amb: float
-    decision: str  # "stop:unambiguous", "stop:budget", "stop:no_candidates", "stop:no_estimate", "move"
+    #: "stop:unambiguous", "stop:budget", "stop:no_candidates", "stop:no_view" (no candidate would
+    #: show the part, ``redraw_unseen``), "stop:no_estimate", "move"
+    decision: str
     hypotheses: PoseHypotheses | None = None
     candidates: list[CandidateScore] = field(default_factory=list)
     chosen: int | None = None  # index into candidates of the view moved to
     n_sampled: int = 0  # G's sampled / feasible counts
+    redraws: int = 0  # G's draws after the first (``redraw_unseen``: every candidate scored unseen)
     timings_ms: dict[str, float] = field(default_factory=dict)
     #: this view's own estimate and entropy (with ``memory`` the record's pose and entropy are
     #: the posterior's, which may differ)
@@ -519,16 +531,31 @@ class NBVAgent:
             self._pending = [i for i in self.rng.permutation(len(poses)) if i != j]
             return rec
         t1 = time.perf_counter()
-        if cfg.posterior_nbv and self.posterior is not None and self.posterior.valid:
-            rec.candidates = self.score_candidates_posterior(cset.candidates, o.intrinsics, obs, rec.timings_ms)
-        else:
-            rec.candidates = self.score_candidates(poses, self._imagined_poses(rec, T_plan), o.intrinsics,
-                                                   rec.timings_ms)
+        rec.candidates = self._score_draw(cset.candidates, rec, T_plan, o.intrinsics, obs)
+        while cfg.redraw_unseen and not any(c.visible for c in rec.candidates):
+            if rec.redraws == cfg.redraw_unseen:
+                rec.decision = "stop:no_view"  # no draw has a view that would show the part
+                return rec
+            rec.redraws += 1
+            cset = self.generator.generate(T_base_cam, (T_plan @ self._centre)[:3], self._agent_qpos(obs, T_plan),
+                                           self.rng)
+            rec.n_sampled += cset.n_sampled
+            if cset.candidates:
+                rec.candidates = self._score_draw(cset.candidates, rec, T_plan, o.intrinsics, obs)
         rec.timings_ms["nbv_evaluation"] = (time.perf_counter() - t1) * 1e3
         order = np.argsort([c.score for c in rec.candidates], kind="stable")
         rec.chosen = int(order[0])
-        self._pending = [int(i) for i in order[1:]]
+        # after a refusal the next-best candidate replaces the move (only one that would show the part)
+        self._pending = [int(i) for i in order[1:] if not cfg.redraw_unseen or rec.candidates[i].visible]
         return rec
+
+    def _score_draw(self, candidates: Sequence, rec: ViewRecord, T_plan: NDArray, intrinsics: CameraIntrinsics,
+                    obs: dict) -> list[CandidateScore]:
+        """Score one draw of G: under the posterior (``posterior_nbv``) or at the imagined poses."""
+        if self.config.posterior_nbv and self.posterior is not None and self.posterior.valid:
+            return self.score_candidates_posterior(candidates, intrinsics, obs, rec.timings_ms)
+        return self.score_candidates([c.T_base_cam for c in candidates], self._imagined_poses(rec, T_plan),
+                                     intrinsics, rec.timings_ms)
 
     def _refuted_on_refine(self, rec: ViewRecord, view_valid: bool) -> bool:
         """``refine_before_stop``: before it stops, the posterior's heaviest hypotheses get a
