@@ -7,7 +7,9 @@ models of the peg and the socket. It holds no episode state: every call reads an
 simulation it was given. What it does, in the order :meth:`HandoverPlanner.hand_over` runs it:
 
 * **survey** (:meth:`~HandoverPlanner.survey_view`): the wrist camera moves out of the
-  manipulation arm's way, to a view of the estimated peg and the socket's nominal pose;
+  manipulation arm's way, to a view of the estimated peg and the socket's nominal pose, along a
+  clear joint route (:meth:`~HandoverPlanner.sensing_route`: straight, through home, or sampled
+  with RRT-Connect where the camera was left close beside the other arm);
 * **grasp** (:meth:`~HandoverPlanner.grasp`): a top-down grasp planned from the *estimated*
   peg pose (:func:`~activepose_envs.insertion.table_grasp`); the fingers close on the peg with
   real contacts and, once they hold it, the hand-object weld is switched on at the relative
@@ -39,6 +41,7 @@ from .contacts import contact_arrays, geom_mask
 from .geometry import axis_angle_to_matrix, invert, look_at, make_pose
 from .insertion import SOCKET_CENTRE_HEIGHT, SeatState, SocketFixture, contact_force, relative_error, table_grasp
 from .kinematics import ArmIK, CameraIK, IKResult
+from .motion_planning import rrt_connect
 from .objects.library import peg_pose_in_socket
 from .trajectory import JointTrajectory, follow
 from .visibility import VisibilityModel
@@ -46,6 +49,10 @@ from .workcell import Workcell
 
 if TYPE_CHECKING:  # the task settings live with the env
     from .envs.peg_in_hole import PegInHoleConfig
+
+#: Joint travel (rad, largest joint) between the configurations a sampled route's segment is
+#: checked at (:meth:`HandoverPlanner.sensing_route`).
+ROUTE_CHECK_RAD = 0.05
 
 #: One scored tracking view: ``(score, q_view, text, socket visibility, worst peg visibility)``.
 ScoredView = tuple[float, NDArray, str, float, float]
@@ -248,11 +255,12 @@ class HandoverPlanner:
             blocked = was_free and not carry_free()  # the camera's start posture is in the carry's way
             if blocked:
                 q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-                if self.sensing_path_free(q_keep, q_home):
-                    self.move_sensing([q_keep, q_home])  # park the camera at home for the carry
+                route = self.sensing_route(q_keep, q_home)
+                if route is not None:
+                    self.move_sensing(route)  # park the camera at home for the carry
                     blocked = not carry_free()
                     if blocked:
-                        self.move_sensing([q_home, q_keep])
+                        self.move_sensing(route[::-1])
             if blocked:  # nowhere for the camera to wait: camera first, as before
                 self.move_sensing([q_keep, q_first])
                 rec["carry"] = self.carry(T_world_est, socket_prior)
@@ -287,36 +295,58 @@ class HandoverPlanner:
         # (+y): the manipulation arm comes from the near, -y corner and would hide the peg.
         azs = np.radians(np.arange(0.0, 141.0, 20.0))
         azs = azs[np.argsort(np.abs(np.angle(np.exp(1j * (azs - az0)))))]
+        views = []
         for el, a in [(el, a) for a in azs[:4] for el in (45, 60)] + [(55, a) for a in azs[4:]]:
             e = np.radians(el)
             d = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             res = self.camera_ik.solve(self.T_base_world @ look_at(mid + self.config.survey_standoff * d, mid),
                                        self.data.qpos)
-            route = self.sensing_route(self.data.qpos[ids.sensing_qpos].copy(), res.q) if res.feasible else None
-            if route is not None:  # a view whose joint path would push through the other arm is passed over
-                self.move_sensing(route)
-                return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg{', via home' if len(route) > 2 else ''})"
+            if res.feasible:
+                views.append((el, a, res.q))
+        # the first view with a straight or home route; only then a sampled route, in the same order
+        q_now = self.data.qpos[ids.sensing_qpos].copy()
+        for sample in (False, True):
+            for el, a, q in views:
+                route = self.sensing_route(q_now, q, sample=sample)
+                if route is not None:  # a view whose joint path would push through the other arm is passed over
+                    self.move_sensing(route)
+                    how = ("" if len(route) == 2 else ", via home" if not sample else
+                           f", sampled route of {len(route) - 1} segments")
+                    return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg{how})"
         return "no feasible survey view with a clear path (the camera stays)"
 
-    def sensing_route(self, q0: NDArray, q1: NDArray) -> list[NDArray] | None:
-        """Collision-free joint waypoints of the sensing arm from ``q0`` to ``q1``: the straight
-        path, else one through its home posture (as ``Estimation-v0``'s planned motion), else
-        ``None``."""
-        if self.sensing_path_free(q0, q1):
+    def sensing_route(self, q0: NDArray, q1: NDArray, sample: bool = True) -> list[NDArray] | None:
+        """Collision-free joint waypoints of the sensing arm from ``q0`` to ``q1`` (each segment a
+        straight joint path, checked by :meth:`sensing_path_free`): the straight path, else one
+        through its home posture (as ``Estimation-v0``'s planned motion), else, with ``sample``, a
+        sampled route (:func:`~activepose_envs.motion_planning.rrt_connect`, seeded, so a trial
+        replays exactly: a camera left close beside the manipulation arm has few clear
+        directions); ``None`` when none is found."""
+        free = self.sensing_path_free
+        if free(q0, q1):
             return [q0, q1]
         q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-        if self.sensing_path_free(q0, q_home) and self.sensing_path_free(q_home, q1):
+        if free(q0, q_home) and free(q_home, q1):
             return [q0, q_home, q1]
-        return None
+        if not sample:
+            return None
+
+        def segment_free(a: NDArray, b: NDArray) -> bool:  # checked every ROUTE_CHECK_RAD of joint travel
+            return free(a, b, n=max(2, int(np.ceil(np.max(np.abs(b - a)) / ROUTE_CHECK_RAD)) + 1))
+
+        ik = self.camera_ik
+        return rrt_connect(np.asarray(q0, dtype=float), np.asarray(q1, dtype=float), segment_free,
+                           ik.joint_lower, ik.joint_upper, np.random.default_rng(0))
 
     def park_camera(self) -> bool:
-        """Move the sensing arm to its home posture along a clear joint path; ``False`` (and no
-        motion) when it is there already or that path is blocked."""
+        """Move the sensing arm to its home posture along a clear route (:meth:`sensing_route`);
+        ``False`` (and no motion) when it is there already or no route is clear."""
         q_now = self.data.qpos[self.ids.sensing_qpos].copy()
         q_home = np.asarray(self.workcell.config.sensing_home, dtype=float)
-        if np.allclose(q_now, q_home, atol=1e-3) or not self.sensing_path_free(q_now, q_home):
+        route = None if np.allclose(q_now, q_home, atol=1e-3) else self.sensing_route(q_now, q_home)
+        if route is None:
             return False
-        self.move_sensing([q_now, q_home])
+        self.move_sensing(route)
         return True
 
     def _grasp_joints(self, T_tcp: NDArray) -> tuple[list[NDArray] | None, IKResult | None]:

@@ -104,8 +104,12 @@ def _setup(method_name: str, job: dict):
 #: 17: the camera reaches its survey view along a clear joint path only (a straight move had left
 #: the sensing arm pressed on the manipulation arm: v16 seeds 10 and 63 of the ambiguous start, the
 #: peg did not come up), and a grasp or lift whose IK fails is tried again with the camera parked
-#: at home (v16 seed 58): the hand-over of every method changed, so all are rerun.
-RESULTS_VERSION = 17
+#: at home (v16 seed 58): the hand-over of every method changed, so all are rerun. 18: where no
+#: straight or home route is clear the camera's route is sampled (RRT-Connect; v17 seeds 28, 51
+#: and 56: the camera was left beside the manipulation arm, the grasp's hand could not pass it),
+#: the contact checks select contacts as arrays, and the default agent redraws G rather than move
+#: where it predicts to see nothing: all are rerun.
+RESULTS_VERSION = 18
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

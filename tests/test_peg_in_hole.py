@@ -294,3 +294,24 @@ def test_spaces_stay_fixed_over_the_phases_and_a_pickled_insertion_continues(env
     bad["tcp"] = np.full(9, np.nan)
     with pytest.raises(ValueError, match="tcp"):
         env.step(bad)
+
+
+def test_a_camera_boxed_in_beside_the_other_arm_gets_home_along_a_sampled_route(env):
+    """A wrist camera left close beside the manipulation arm (the first view of lying seed 28: its
+    link 6 a few millimetres from the other arm's link 5) has neither a straight path home nor
+    one anywhere near it; :meth:`HandoverPlanner.sensing_route` then samples one (RRT-Connect),
+    every segment of which is clear, and :meth:`park_camera` takes it."""
+    env.reset(seed=28)  # the camera at its first view
+    e = env.unwrapped
+    pl = e.planner
+    q_beside = e.data.qpos[e.ids.sensing_qpos].copy()
+    q_home = np.asarray(e.workcell.config.sensing_home, dtype=float)
+    assert pl.sensing_path_free(q_beside, q_beside + 1e-4), "the set-up starts in contact"
+    assert not pl.sensing_path_free(q_beside, q_home), "the set-up no longer blocks the straight path home"
+    assert pl.sensing_route(q_beside, q_home, sample=False) is None
+    route = pl.sensing_route(q_beside, q_home)
+    assert route is not None and len(route) > 2
+    assert np.allclose(route[0], q_beside) and np.allclose(route[-1], q_home)
+    assert all(pl.sensing_path_free(a, b, n=40) for a, b in zip(route[:-1], route[1:]))
+    assert pl.park_camera()
+    assert np.allclose(e.data.qpos[e.ids.sensing_qpos], q_home, atol=0.05)
