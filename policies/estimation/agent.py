@@ -46,7 +46,9 @@ hypotheses get a score-guided local search on every view (``refine_before_stop``
 :meth:`~policies.estimation.posterior.PosePosterior.refine`) and the stop rule is checked again:
 a hypothesis a few degrees off the truth that the estimator's grid and ICP left below a wrong
 one climbs to it, and the view is seen to be ambiguous; G screens poses out of the arm's reach
-before IK (``candidate_screening``, :data:`~activepose_envs.candidates.SCREENING`).
+before IK (``candidate_screening``, :data:`~activepose_envs.candidates.SCREENING`). And one
+more: a draw of G in which every candidate scores as unseen is drawn again, and the agent stops
+rather than move where it predicts to see nothing (``redraw_unseen``).
 
 A move after which the real view gives no valid estimate (the part left the image or is
 hidden) is a *lost move*: the posterior keeps what it had, the view's direction is barred for
