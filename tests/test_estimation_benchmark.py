@@ -71,11 +71,11 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     assert set(current_record(mixed)["methods"]) == {"fixed_view"}
     fresh = {"version": RESULTS_VERSION, "methods": {"activepose": {"version": est_version_of("activepose")}}}
     assert current_record(fresh) == fresh
-    # Table V: version 17 (the hand-over's camera paths and parking) reruns every method: none
-    # carries an earlier version's trials; a carried method keeps the version it names
+    # Table V: version 18 (the camera's sampled route, the redraw of an all-unseen G) reruns every
+    # method: none carries an earlier version's trials; a carried method keeps the version it names
     from benchmarks import assembly
 
-    assert ASM_V == 17
+    assert ASM_V == 18
     for m in ("activepose", "activepose_paper", "random_nbv+pose_servo", "fixed_view+pose_servo", "oracle+pose_servo"):
         assert version_of(m) == ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)
