@@ -102,6 +102,8 @@ class HandoverPlanner:
         self.T_world_mbase = workcell.T_world_base("manip")
         self.hand_body = int(self.model.site_bodyid[self.ids.tcp_site])
         self._scratch: mujoco.MjData | None = None
+        #: per arm ("sensing", "manip"): geom masks of :meth:`arm_path_free` (its geoms, the ignored ones)
+        self._path_masks: dict[str, tuple[NDArray[np.bool_], NDArray[np.bool_]]] = {}
 
     # ------------------------------------------------------------------ poses
     def T_world_obj(self) -> NDArray:
@@ -183,9 +185,12 @@ class HandoverPlanner:
         if self._scratch is None:
             self._scratch = mujoco.MjData(self.model)
         d = self._scratch
-        arm = geom_mask(self.model, self.camera_ik.arm_geoms if arm_name == "sensing" else self.manip_ik.arm_geoms)
+        if arm_name not in self._path_masks:  # (the arm's geoms, geoms its contacts may touch)
+            ik = self.camera_ik if arm_name == "sensing" else self.manip_ik
+            self._path_masks[arm_name] = (geom_mask(self.model, ik.arm_geoms), geom_mask(
+                self.model, self.ids.object_geoms.tolist() if arm_name == "manip" else ()))
+        arm, ignore = self._path_masks[arm_name]
         adr = self.ids.sensing_qpos if arm_name == "sensing" else self.ids.manip_qpos[:7]
-        ignore = geom_mask(self.model, self.ids.object_geoms.tolist() if arm_name == "manip" else ())
         T_hand_obj = invert(self.T_world_hand()) @ self.T_world_obj()
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
         for s in np.linspace(0.0, 1.0, n)[1:]:
@@ -408,10 +413,11 @@ class HandoverPlanner:
         self.weld_peg(invert(self.T_world_hand()) @ T_w_obj)
         T = T_tcp.copy()
         T[2, 3] += cfg.lift_height
-        res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
+        T_mb_lift = invert(self.T_world_mbase) @ T
+        res = self.manip_ik.solve(T_mb_lift, self.data.qpos)
         if not res.feasible and self.park_camera():
             rec["camera_parked"] = True  # the camera was in the lift's way
-            res = self.manip_ik.solve(invert(self.T_world_mbase) @ T, self.data.qpos)
+            res = self.manip_ik.solve(T_mb_lift, self.data.qpos)
         if res.feasible:
             self.follow_manip(res.q, speed=0.3)
         else:

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .cache import cache_dir, load_or_build, write_npz
+from .contacts import contact_arrays
 from .geometry import invert, look_at
 from .kinematics import ArmIK, IKConfig
 from .progress import progress_bar
@@ -246,17 +247,14 @@ def map_key(wc: Workcell, config: ReachabilityMapConfig) -> str:
     return hashlib.sha256(repr((FORMAT, astuple(config), _sensing_key(wc))).encode()).hexdigest()[:16]
 
 
-def arm_contacts(model: mujoco.MjModel, data: mujoco.MjData, arm_geoms: set[int], other_geoms: set[int]) -> bool:
-    """Whether any of ``arm_geoms`` touches (penetrates) any of ``other_geoms`` in ``data``
-    (positions as set by the caller; runs ``mj_kinematics`` + ``mj_collision``)."""
+def arm_contacts(model: mujoco.MjModel, data: mujoco.MjData, arm: NDArray[np.bool_], other: NDArray[np.bool_]) -> bool:
+    """Whether any geom of the mask ``arm`` touches (penetrates) any of the mask ``other`` in
+    ``data`` (masks from :func:`~activepose_envs.contacts.geom_mask`; positions as set by the
+    caller; runs ``mj_kinematics`` + ``mj_collision``)."""
     mujoco.mj_kinematics(model, data)
     mujoco.mj_collision(model, data)
-    for i in range(data.ncon):
-        c = data.contact[i]
-        g1, g2 = int(c.geom1), int(c.geom2)
-        if c.dist < 0 and ((g1 in arm_geoms and g2 in other_geoms) or (g2 in arm_geoms and g1 in other_geoms)):
-            return True
-    return False
+    g1, g2, dist = contact_arrays(data)
+    return bool(np.any((dist < 0) & ((arm[g1] & other[g2]) | (arm[g2] & other[g1]))))
 
 
 def main(argv: list[str] | None = None) -> int:

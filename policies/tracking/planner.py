@@ -43,6 +43,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from activepose_envs.contacts import geom_mask
 from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9
 from activepose_envs.reachability_map import CameraReachabilityMap, ReachabilityMapConfig, arm_contacts
 from activepose_envs.visibility import VisibilityConfig, VisibilityModel
@@ -128,10 +129,10 @@ class PlanningDemonstrator:
         # visual meshes: a conservative and several times cheaper occlusion test)
         self._vis = VisibilityModel(m, e.part.mesh, e.ids.object_body,
                                     VisibilityConfig(n_points=config.visibility_points, geom_groups=(0, 3)))
-        self._sensing_geoms = set(g for g in mink.get_subtree_geom_ids(m, e.ids.sensing_base_body)
-                                  if m.geom_contype[g] or m.geom_conaffinity[g])
-        self._other_geoms = set(g for g in mink.get_subtree_geom_ids(m, e.ids.manip_base_body)
-                                if m.geom_contype[g] or m.geom_conaffinity[g]) | set(e.ids.object_geoms.tolist())
+        self._sensing_geoms = geom_mask(m, [g for g in mink.get_subtree_geom_ids(m, e.ids.sensing_base_body)
+                                            if m.geom_contype[g] or m.geom_conaffinity[g]])
+        self._other_geoms = geom_mask(m, [g for g in mink.get_subtree_geom_ids(m, e.ids.manip_base_body)
+                                          if m.geom_contype[g] or m.geom_conaffinity[g]] + e.ids.object_geoms.tolist())
         self._dir: NDArray | None = None
         self._r = config.preferred_standoff
         self._view: tuple[int, int] | None = None  # the lattice view moved to; None: hold the current view
