@@ -49,10 +49,16 @@ class VisibilityModel:
     """Visibility of one body's mesh from a camera in a MuJoCo scene."""
 
     def __init__(self, model: mujoco.MjModel, mesh: trimesh.Trimesh, body: int,
-                 config: VisibilityConfig = VisibilityConfig()):
+                 config: VisibilityConfig = VisibilityConfig(), exclude_body: int = -1):
+        """``exclude_body``: a body whose geoms the rays pass through (MuJoCo's ``bodyexclude``),
+        e.g. the one the camera is mounted on: a camera does not see its own housing, and an eye
+        placed near the camera (a planner's look-ahead) must not start inside it."""
+        if not -1 <= exclude_body < model.nbody:
+            raise ValueError(f"exclude_body must be a body id of the model (0..{model.nbody - 1}) or -1, got {exclude_body}")
         self.model = model
         self.body = body
         self.config = config
+        self.exclude_body = int(exclude_body)
         # Even (Poisson-disk) sampling may return a few points fewer than asked; that is fine.
         trimesh_log = logging.getLogger("trimesh")
         level = trimesh_log.level
@@ -108,7 +114,7 @@ class VisibilityModel:
         k = len(vec)
         geomid, dist = self._geomid[:k], self._dist[:k]
         mujoco.mj_multiRay(self.model, data, np.asarray(eye, dtype=np.float64), np.ascontiguousarray(unit).ravel(),
-                           self._geomgroup, static, -1, geomid, dist, None, k, cfg.max_depth * 2)
+                           self._geomgroup, static, self.exclude_body, geomid, dist, None, k, cfg.max_depth * 2)
         hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
         return (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance), hit_body
 

@@ -291,26 +291,28 @@ class TrackingEnv(gym.Env):
         frac = float(rng.uniform(0.45, 0.65))
         self._occlusion = (start, dur, side, frac)
 
-    def _update_occluder(self, t_step: float) -> None:
+    def _update_occluder(self, t_step: float, data: mujoco.MjData | None = None) -> None:
         """Sweep the board across the current camera-object line of sight at constant speed.
 
         Its centre is within one board half-width of the line of sight for ``dur`` control
         steps (the covering phase); it enters and leaves from two half-widths further out and
-        is parked under the floor otherwise.
+        is parked under the floor otherwise. ``data``: the state to move it in (default the env's;
+        a planner's copy, positions as last computed).
         """
+        data = self.data if data is None else data
         mid = self.ids.occluder_mocap
         if self._occlusion is None:
-            self.data.mocap_pos[mid] = [0.0, 0.0, -5.0]
+            data.mocap_pos[mid] = [0.0, 0.0, -5.0]
             return
         start, dur, side, frac = self._occlusion
         half_w = OCCLUDER_HALF_SIZE[0]
         speed = 2.0 * half_w / dur  # metres per control step
         x = (t_step - (start + dur / 2.0)) * speed
         if abs(x) > 3.0 * half_w:
-            self.data.mocap_pos[mid] = [0.0, 0.0, -5.0]
+            data.mocap_pos[mid] = [0.0, 0.0, -5.0]
             return
-        cam = self.T_world_cam("wrist")[:3, 3]
-        los = self.data.xpos[self.ids.object_body] - cam
+        cam = data.site_xpos[self.ids.wrist_site].copy()
+        los = data.xpos[self.ids.object_body] - cam
         L = float(np.linalg.norm(los))
         u = los / L
         sdir = side - (side @ u) * u
@@ -319,8 +321,8 @@ class TrackingEnv(gym.Env):
         R = look_at(centre - u, centre)[:3, :3]  # the board faces the camera
         q = np.zeros(4)
         mujoco.mju_mat2Quat(q, R.ravel())
-        self.data.mocap_pos[mid] = centre
-        self.data.mocap_quat[mid] = q
+        data.mocap_pos[mid] = centre
+        data.mocap_quat[mid] = q
 
     # ------------------------------------------------------------------ tracker
     @property
@@ -438,20 +440,10 @@ class TrackingEnv(gym.Env):
             T_target = vec9_to_pose(a, strict=True)
         except ValueError as e:
             raise ValueError(f"action ([x, y, z, r6d] target of the sensing flange in its base frame): {e}") from None
-        ids = self.ids
         res = self.sensing_ik.step_towards(T_target, self.data.qpos, self.dt, self.config.sensing_max_velocity,
                                            self.config.ik_iterations)
-        q0_s = self.data.qpos[ids.sensing_qpos].copy()
-        q1_s = res.q
-        k = self._t
-        q0_m, q1_m = self._q_manip[k], self._q_manip[min(k + 1, len(self._q_manip) - 1)]
-        for i in range(1, self.n_substeps + 1):
-            s = i / self.n_substeps
-            self.data.ctrl[ids.sensing_act] = q0_s + s * (q1_s - q0_s)
-            self.data.ctrl[ids.manip_act[:7]] = q0_m + s * (q1_m - q0_m)
-            if self._occlusion is not None and i % 10 == 0:
-                self._update_occluder(k + s)
-            mujoco.mj_step(self.model, self.data)
+        q0_s = self.data.qpos[self.ids.sensing_qpos].copy()
+        self.advance(self.data, res.q, self._t)
         self._t += 1
         self._update_occluder(self._t)
         mujoco.mj_forward(self.model, self.data)
@@ -469,6 +461,24 @@ class TrackingEnv(gym.Env):
             info["is_success"] = True
         reward = 0.0 if pose_loss else 1.0
         return obs, reward, terminated, truncated, info
+
+    def advance(self, data: mujoco.MjData, q_sensing: NDArray, k: int, occluder: bool = True) -> None:
+        """One control step of physics on ``data`` (the env's own state, or a planner's copy of it,
+        ``mujoco.mj_copyData``): the sensing arm's servos are streamed from where its joints are to
+        ``q_sensing`` and the manipulation arm's from its planned joints at step ``k`` to ``k + 1``,
+        over ``n_substeps`` physics steps, the occlusion board sweeping as it does (``occluder=False``:
+        it stays where it is, e.g. parked by a look-ahead)."""
+        ids = self.ids
+        q0_s = data.qpos[ids.sensing_qpos].copy()
+        q1_s = np.asarray(q_sensing, dtype=float)
+        q0_m, q1_m = self._q_manip[min(k, len(self._q_manip) - 1)], self._q_manip[min(k + 1, len(self._q_manip) - 1)]
+        for i in range(1, self.n_substeps + 1):
+            s = i / self.n_substeps
+            data.ctrl[ids.sensing_act] = q0_s + s * (q1_s - q0_s)
+            data.ctrl[ids.manip_act[:7]] = q0_m + s * (q1_m - q0_m)
+            if occluder and self._occlusion is not None and i % 10 == 0:
+                self._update_occluder(k + s, data)
+            mujoco.mj_step(self.model, data)
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -35,7 +35,7 @@ in ``docs/experiments/tracking.md``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import mink
@@ -75,6 +75,12 @@ class PlannerConfig:
     joint_velocity: float = 2.0  # rad/s (the env's sensing_max_velocity)
     visibility_points: int = 48  # surface samples of the planning visibility model
     check_contacts: bool = True
+    rollout_steps: int = 15  # control steps each checked option's execution is simulated (0: no rollouts)
+    rollout_options: int = 3  # at most this many options besides the committed one are rolled out per plan
+    rollout_options_lost: int = 8  # ... or this many while every rollout so far loses the part
+    max_blind_steps: int = 8  # a rollout with a longer run of invalid frames (or the part out of the image) loses it
+    w_blind: float = 1.0  # score per share of the rollout's frames the tracker would find invalid
+    rollout_occluder: bool = True  # rollouts sweep the occlusion board on its schedule (privileged, like the plan)
     reach: ReachabilityMapConfig = ReachabilityMapConfig()
 
     def __post_init__(self) -> None:
@@ -86,6 +92,8 @@ class PlannerConfig:
             raise ValueError("PlannerConfig.visible_cap must be in (0, 1] and min_visible in [0, 1]")
         if self.max_dir_step <= 0 or self.max_step <= 0 or self.joint_velocity <= 0:
             raise ValueError("PlannerConfig: max_dir_step, max_step and joint_velocity must be > 0")
+        if min(self.rollout_steps, self.rollout_options, self.rollout_options_lost, self.max_blind_steps) < 0:
+            raise ValueError("PlannerConfig: rollout_steps, rollout_options(_lost) and max_blind_steps must be >= 0")
 
 
 @dataclass
@@ -99,6 +107,34 @@ class PlannedView:
     travel_s: float
     n_scored: int  # views scored (reachable at every instant)
     switched: bool
+    rollout: "Rollout | None" = None  # the chosen option's simulated execution (None: not rolled out)
+    n_rollouts: int = 0  # options rolled out in this plan
+
+
+@dataclass
+class _Trace:
+    """A simulated execution of one option: the state after its last step and what each step saw."""
+
+    view: tuple[int, int] | None
+    t0: int  # the env step it starts from; entry j is the state after step t0 + j
+    data: mujoco.MjData
+    vis: list = field(default_factory=list)
+    fov: list = field(default_factory=list)
+    qpos: list = field(default_factory=list)
+
+
+@dataclass
+class Rollout:
+    """An option's execution simulated with the env's own velocity-limited IK step."""
+
+    visible: NDArray[np.float64]  # visible fraction at each simulated step (0 where out of the image)
+    in_fov: NDArray[np.bool_]
+    n_invalid: int  # frames the tracker would find invalid (out of the image or below its visible share)
+    lost_at: int  # first step out of the image or of a run of more than ``max_blind_steps`` invalid frames; -1: kept
+
+    @property
+    def lost(self) -> bool:
+        return self.lost_at >= 0
 
 
 def _slerp_dir(a: NDArray, b: NDArray, s: float) -> NDArray:
@@ -125,10 +161,17 @@ class PlanningDemonstrator:
         self.map = reach_map or CameraReachabilityMap.for_workcell(e.workcell, config.reach)
         m = e.model
         self._data = mujoco.MjData(m)  # the planner's scratch state; the env's stays untouched
+        self._trace: _Trace | None = None  # the committed option's simulated execution
+        self._traces: list[_Trace] = []  # this plan's rollouts
+        self._spare: list[mujoco.MjData] = []  # physics copies for rollouts
+        self._planning = False
         # rays against the cell and the arms' collision geoms (convex, a little larger than the
         # visual meshes: a conservative and several times cheaper occlusion test)
+        # the camera's own mount and housing are left out of the rays: a look-ahead eye a few
+        # centimetres from the camera would otherwise start inside the housing's box
         self._vis = VisibilityModel(m, e.part.mesh, e.ids.object_body,
-                                    VisibilityConfig(n_points=config.visibility_points, geom_groups=(0, 3)))
+                                    VisibilityConfig(n_points=config.visibility_points, geom_groups=(0, 3)),
+                                    exclude_body=int(m.cam_bodyid[e.ids.wrist_cam]))
         self._sensing_geoms = geom_mask(m, [g for g in mink.get_subtree_geom_ids(m, e.ids.sensing_base_body)
                                             if m.geom_contype[g] or m.geom_conaffinity[g]])
         self._other_geoms = geom_mask(m, [g for g in mink.get_subtree_geom_ids(m, e.ids.manip_base_body)
@@ -219,21 +262,154 @@ class PlanningDemonstrator:
         capped = np.minimum(visible, cfg.visible_cap)
         score = ((1 - cfg.w_worst) * capped.mean(axis=0) + cfg.w_worst * capped.min(axis=0) - cfg.w_travel * steps_needed / hz
                  - cfg.w_standoff * np.abs(cand_r - cfg.preferred_standoff))
+        raw_score = score
         score = np.where(valid, score, -np.inf)
         # The committed option: the lattice view being moved to, or holding.
         committed = hold if self._view is None else self._view[0] * S + self._view[1]
-        best = int(np.argmax(score))
-        switched = best != committed
-        if committed >= 0 and valid[committed] and visible[:, committed].min() >= cfg.min_visible \
-                and score[committed] >= score[best] - cfg.hysteresis:
-            best, switched = committed, False
+        view_of = lambda c: None if c == hold else (c // S, c % S)  # noqa: E731
+        rollouts: dict[int, Rollout] = {}
+        if cfg.rollout_steps > 0:
+            standoff_pen = -cfg.w_standoff * np.abs(cand_r - cfg.preferred_standoff)  # (travel: the rollout flies it)
+            self._planning, self._traces = True, []
+            try:
+                best, switched = self._choose_by_rollout(raw_score, standoff_pen, valid, committed, view_of, rollouts)
+            finally:
+                self._planning = False
+            keep = next((tr for tr in self._traces if tr.view == view_of(best)), None)
+            for tr in self._traces + ([self._trace] if self._trace is not None else []):
+                if tr is not keep and all(tr.data is not x for x in self._spare):
+                    self._spare.append(tr.data)
+            self._trace, self._traces = keep, []
+        else:
+            best = int(np.argmax(score))
+            switched = best != committed
+            if valid[committed] and visible[:, committed].min() >= cfg.min_visible \
+                    and score[committed] >= score[best] - cfg.hysteresis:
+                best, switched = committed, False
         self._planned = True
-        self._view = None if best == hold else (best // S, best % S)
-        plan = PlannedView(-1 if best == hold else best // S, -1 if best == hold else best % S, float(score[best]),
-                           visible[:, best].copy(), float(steps_needed[best] / hz), int(valid.sum()), switched)
+        self._view = view_of(best)
+        plan = PlannedView(-1 if best == hold else best // S, -1 if best == hold else best % S, float(raw_score[best]),
+                           visible[:, best].copy(), float(steps_needed[best] / hz), int(valid.sum()), switched,
+                           rollouts.get(best), len(rollouts))
         self.last_plan = plan
         self.plans.append(plan)
         return plan
+
+    def _choose_by_rollout(self, score: NDArray, penalties: NDArray, valid: NDArray, committed: int, view_of,
+                           rollouts: dict[int, "Rollout"]) -> tuple[int, bool]:
+        """Check the look-ahead's ranking against the execution itself: the committed option is
+        rolled out first and kept while its rollout keeps the part at ``min_visible`` or more on
+        average, with no invalid frame, and no option scores ``hysteresis`` more; otherwise options
+        are rolled out best-first (at most ``rollout_options``) and the rollout decides: its mean
+        (capped) visible fraction, less the option's standoff ``penalties`` (its travel is flown in the
+        rollout) and ``w_blind`` per share of invalid frames (an option whose rollout loses the part ranks after
+        every one that keeps it, the latest loss first)."""
+        cfg = self.config
+        n = cfg.rollout_steps
+
+        def net(c: int) -> float:
+            r = rollouts[c]
+            pen = cfg.w_blind * r.n_invalid / n
+            if r.lost:
+                pen += 10.0 + (n - r.lost_at) / n
+            return float(np.minimum(r.visible, cfg.visible_cap).mean() + penalties[c]) - pen
+
+        order = [int(c) for c in np.argsort(-np.where(valid, score, -np.inf)) if valid[c]]
+        # The committed option is judged by its rollout alone (the map's reach and the look-ahead's
+        # end-point contact check are the coarse model the rollout replaces).
+        rollouts[committed] = r = self.rollout(view_of(committed))
+        if not r.lost and r.n_invalid == 0 and r.visible.mean() >= cfg.min_visible \
+                and (not order or score[order[0]] <= score[committed] + cfg.hysteresis):
+            return committed, False
+        tried = 0
+        for c in order:
+            kept = any(not x.lost for x in rollouts.values())
+            if tried >= (cfg.rollout_options if kept else cfg.rollout_options_lost):
+                break
+            if c in rollouts:
+                continue
+            rollouts[c] = self.rollout(view_of(c))
+            tried += 1
+            if not rollouts[c].lost and rollouts[c].n_invalid == 0:
+                break  # best-first: a clean rollout of the best unrolled option ends the search
+        nets = {c: net(c) for c in rollouts}
+        best = max(nets, key=nets.get)
+        if best != committed and nets[committed] >= nets[best] - cfg.hysteresis and not rollouts[committed].lost:
+            best = committed
+        return best, best != committed
+
+    def rollout(self, view: tuple[int, int] | None, steps: int | None = None) -> "Rollout":
+        """Simulate executing ``view`` (a lattice view ``(direction, standoff)``; ``None``: hold the
+        current view) for ``steps`` control steps (default ``rollout_steps``) from the env's current
+        state, on a copy of the env's physics: :meth:`command` each step, the env's own
+        velocity-limited IK step (``sensing_ik.step_towards``) and its physics step
+        (:meth:`~activepose_envs.envs.tracking.TrackingEnv.advance`: the servos' lag, joint limits and
+        contacts included; the manipulation arm on its plan, the occlusion board on its schedule
+        unless ``rollout_occluder`` is off), and the part's visibility from the camera where the
+        simulated joints put it (the env's own visibility test, which its ``"fast"`` tracker's validity
+        is made of). A sensing arm driven into the
+        manipulation arm stalls there in the rollout as it would for real (its actuators saturate).
+
+        The physics is deterministic, so the committed option's simulated trace stays true while
+        it is executed: a later call for the same option extends that trace (``replan_every`` steps
+        per plan) instead of simulating it again, when the env's joints are where it predicted."""
+        e, cfg = self.env, self.config
+        n = cfg.rollout_steps if steps is None else int(steps)
+        tr = self._trace
+        if tr is not None and tr.view == view and tr.t0 < e._t <= tr.t0 + len(tr.qpos) \
+                and np.allclose(tr.qpos[e._t - tr.t0 - 1], e.data.qpos, atol=1e-7):
+            del tr.vis[: e._t - tr.t0], tr.fov[: e._t - tr.t0], tr.qpos[: e._t - tr.t0]
+            tr.t0 = e._t
+        else:
+            tr = _Trace(view, e._t, self._spare.pop() if self._spare else mujoco.MjData(e.model))
+            mujoco.mj_copyData(tr.data, e.model, e.data)  # positions, velocities, servo states
+            if not cfg.rollout_occluder:
+                tr.data.mocap_pos[e.ids.occluder_mocap] = [0.0, 0.0, -5.0]
+            mujoco.mj_forward(e.model, tr.data)
+        self._extend(tr, n)
+        if self._planning:
+            self._traces.append(tr)  # plan() keeps the chosen option's trace
+        elif tr is not self._trace:
+            self._spare.append(tr.data)
+        vis = np.zeros(n)
+        fov = np.zeros(n, dtype=bool)
+        vis[:], fov[:] = tr.vis[:n], tr.fov[:n]
+        ok = fov & (vis >= e.config.min_visible_fraction)
+        run, lost_at = 0, -1
+        for j in range(n):
+            run = 0 if ok[j] else run + 1
+            if not fov[j] or run > cfg.max_blind_steps:
+                lost_at = j
+                break
+        return Rollout(vis, fov, int((~ok).sum()), lost_at)
+
+    def _extend(self, tr: "_Trace", n: int) -> None:
+        """Simulate ``tr`` on until it covers ``n`` steps."""
+        e, cfg = self.env, self.config
+        hz = e.config.control_hz
+        d = tr.data
+        site = e.ids.wrist_site
+        board = cfg.rollout_occluder
+        while len(tr.vis) < n:
+            k = tr.t0 + len(tr.vis)
+            T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
+            p_now = d.xpos[e.ids.object_body].copy()
+            self._sync()
+            _, p_fut = self._planned_state(k + int(round(cfg.lookahead * hz)))
+            _, p_next = self._planned_state(k + 1)
+            T_target = self.command(T_wc, p_now, p_next, p_fut, tr.view)
+            res = e.sensing_ik.step_towards(e.T_base_world @ T_target @ T_C_E, d.qpos, e.dt,
+                                            e.config.sensing_max_velocity, e.config.ik_iterations)
+            e.advance(d, res.q, k, occluder=board)
+            if board:
+                e._update_occluder(k + 1, d)
+            mujoco.mj_forward(e.model, d)
+            # the env's own visibility test (visual geoms): the rollout sees what its tracker will
+            v = e.visibility.compute(d, make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy()),
+                                     e.wrist_K_full)
+            tr.vis.append(v.visible_fraction)
+            tr.fov.append(v.in_fov)
+            tr.qpos.append(d.qpos.copy())
 
     # ------------------------------------------------------------------ policy API
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
@@ -243,6 +419,12 @@ class PlanningDemonstrator:
         self._k = 0
         self.last_plan = None
         self.plans = []
+        self._drop_trace()
+
+    def _drop_trace(self) -> None:
+        if self._trace is not None:
+            self._spare.append(self._trace.data)
+            self._trace = None
 
     def _from_camera(self) -> None:
         """The viewing direction and distance from where the camera is now."""
@@ -257,6 +439,7 @@ class PlanningDemonstrator:
         self._from_camera()
         self._view = None
         self._planned = False
+        self._drop_trace()
 
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
         if self._dir is None:
@@ -264,7 +447,6 @@ class PlanningDemonstrator:
         e, cfg = self.env, self.config
         hz = e.config.control_hz
         self._from_camera()  # plan and orbit on from where the camera is, not from where it was sent
-        d_now = self._dir.copy()
         if self._k % cfg.replan_every == 0 or not self._planned:
             self.plan()
         self._k += 1
@@ -272,26 +454,38 @@ class PlanningDemonstrator:
         self._sync()
         _, p_fut = self._planned_state(e._t + int(round(cfg.lookahead * hz)))
         _, p_next = self._planned_state(e._t + 1)
-        if self._view is not None:
-            target_dir = self.map.directions[self._view[0]]
-            target_r = float(self.map.standoffs[self._view[1]])
-            ang = float(np.arccos(np.clip(target_dir @ self._dir, -1, 1)))
-            self._dir = _slerp_dir(self._dir, target_dir, min(1.0, cfg.max_dir_step / max(ang, 1e-9)))
-            self._r += float(np.clip(target_r - self._r, -cfg.max_standoff_step, cfg.max_standoff_step))
+        T_new = self.command(e.T_world_cam("wrist"), p_now, p_next, p_fut, self._view)
+        return pose_to_vec9(e.T_base_world @ T_new @ T_C_E)
+
+    def command(self, T_world_cam: NDArray, p_now: NDArray, p_next: NDArray, p_fut: NDArray,
+                view: tuple[int, int] | None) -> NDArray[np.float64]:
+        """The camera target (OpenCV, world) of one control step: orbit from where the camera is
+        towards ``view`` (``None``: hold the direction, drift to the preferred standoff), backing off
+        first when the part at ``p_next`` is closer than ``min_distance``, and aim between the part
+        now and ``p_fut``, each capped per step (the module docstring's execution)."""
+        cfg = self.config
+        cam = T_world_cam[:3, 3]
+        v = cam - p_now
+        r = float(np.linalg.norm(v))
+        d_now = v / max(r, 1e-9)
+        direction = d_now
+        if view is not None:
+            target_dir = self.map.directions[view[0]]
+            target_r = float(self.map.standoffs[view[1]])
+            ang = float(np.arccos(np.clip(target_dir @ d_now, -1, 1)))
+            direction = _slerp_dir(d_now, target_dir, min(1.0, cfg.max_dir_step / max(ang, 1e-9)))
+            r += float(np.clip(target_r - r, -cfg.max_standoff_step, cfg.max_standoff_step))
         else:  # holding: keep the direction, drift back to the preferred distance
-            self._r += float(np.clip(cfg.preferred_standoff - self._r, -cfg.max_standoff_step / 2, cfg.max_standoff_step / 2))
-        p_look = 0.5 * (p_now + p_fut)
-        T_wc = e.T_world_cam("wrist")
-        cam = T_wc[:3, 3]
+            r += float(np.clip(cfg.preferred_standoff - r, -cfg.max_standoff_step / 2, cfg.max_standoff_step / 2))
         if float(np.linalg.norm(cam - p_next)) < cfg.min_distance:
-            self._dir = d_now  # too close to the part (it came at the camera): back off before orbiting on
-        step = p_next + self._r * self._dir - cam
+            direction = d_now  # too close to the part (it came at the camera): back off before orbiting on
+        step = p_next + r * direction - cam
         n = float(np.linalg.norm(step))
         if n > cfg.max_step:
             step *= cfg.max_step / n
         p_new = cam + step
-        R_new = _swing_capped(T_wc[:3, :3], p_new, p_look, cfg.max_rot_step, cfg.max_roll_step)
-        return pose_to_vec9(e.T_base_world @ make_pose(R_new, p_new) @ T_C_E)
+        R_new = _swing_capped(T_world_cam[:3, :3], p_new, 0.5 * (p_now + p_fut), cfg.max_rot_step, cfg.max_roll_step)
+        return make_pose(R_new, p_new)
 
 
-__all__ = ["PlanningDemonstrator", "PlannerConfig", "PlannedView"]
+__all__ = ["PlanningDemonstrator", "PlannerConfig", "PlannedView", "Rollout"]
