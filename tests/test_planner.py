@@ -87,6 +87,78 @@ def test_the_planner_keeps_the_part_in_view_through_the_sweep(sweep_env):
     assert all(p.n_scored > 0 for p in planner.plans)
 
 
+def _execute(env, planner, view, steps):
+    """Fly ``view`` in the env with the planner's own per-step command; the infos of those steps."""
+    e = env
+    infos = []
+    for _ in range(steps):
+        planner._sync()
+        _, p_fut = planner._planned_state(e._t + int(round(planner.config.lookahead * e.config.control_hz)))
+        _, p_next = planner._planned_state(e._t + 1)
+        T = planner.command(e.T_world_cam("wrist"), e.data.xpos[e.ids.object_body].copy(), p_next, p_fut, view)
+        _, _, term, _, info = e.step(pose_to_vec9(e.T_base_world @ T @ T_C_E))
+        infos.append(info)
+        if term:
+            break
+    return infos
+
+
+@pytest.mark.parametrize("view", [None, (5, 0)])
+def test_a_rollout_predicts_what_the_env_then_does(sweep_env, view):
+    """The rollout runs the env's own IK step and physics on a copy of its state, so executing the
+    option afterwards sees what the rollout predicted, frame by frame (holding, and a long orbit
+    that the IK clips)."""
+    planner = PlanningDemonstrator(sweep_env)
+    obs, info = sweep_env.reset(seed=SWEEP_SEED)
+    planner.reset(obs, info)
+    for _ in range(8):
+        obs, *_ = sweep_env.step(planner.act(obs))
+    r = planner.rollout(view, 12)
+    infos = _execute(sweep_env, planner, view, 12)
+    seen = np.array([i["visible_fraction"] for i in infos])
+    np.testing.assert_allclose(r.visible[:len(seen)], seen, atol=1e-9)
+    assert list(r.in_fov[:len(seen)]) == [i["in_fov"] for i in infos]
+    assert r.lost == (len(infos) < 12 or r.lost_at >= 0)
+
+
+def test_the_committed_trace_is_extended_not_simulated_again(sweep_env):
+    planner = PlanningDemonstrator(sweep_env)
+    obs, info = sweep_env.reset(seed=SWEEP_SEED)
+    planner.reset(obs, info)
+    for _ in range(7):  # plans at steps 0, 3, 6
+        obs, *_ = sweep_env.step(planner.act(obs))
+    trace = planner._trace
+    assert trace is not None and trace.t0 == 6 and trace.view == planner._view
+    fresh = PlanningDemonstrator(sweep_env, reach_map=planner.map).rollout(planner._view)
+    for _ in range(3):  # the next plan (step 9) reuses the trace when it keeps its option
+        obs, *_ = sweep_env.step(planner.act(obs))
+    if planner._view == trace.view and planner._trace is trace:
+        assert trace.t0 == 9 and len(trace.vis) >= planner.config.rollout_steps
+    np.testing.assert_allclose(fresh.visible[3:], planner.rollout(trace.view).visible[:len(fresh.visible) - 3],
+                               atol=1e-9)
+
+
+def test_the_look_ahead_does_not_see_the_cameras_own_housing(sweep_env):
+    """An eye a centimetre behind the lens is inside the camera housing: its rays must pass through
+    it (the camera is mounted there; it never sees its housing), or the look-ahead would call every
+    view near the current one blind."""
+    from activepose_envs.visibility import VisibilityConfig, VisibilityModel
+
+    e = sweep_env
+    e.reset(seed=SWEEP_SEED)
+    T = e.T_world_cam("wrist")
+    eye = T[:3, 3] - 0.01 * T[:3, 2]
+    p = e.data.xpos[e.ids.object_body].copy()
+    cfg = VisibilityConfig(n_points=48, geom_groups=(0, 3))
+    blind = VisibilityModel(e.model, e.part.mesh, e.ids.object_body, cfg)
+    mounted = VisibilityModel(e.model, e.part.mesh, e.ids.object_body, cfg,
+                              exclude_body=int(e.model.cam_bodyid[e.ids.wrist_cam]))
+    assert blind.visible_fractions(e.data, eye[None], p, e.wrist_K_full)[0] == 0.0
+    assert mounted.visible_fractions(e.data, eye[None], p, e.wrist_K_full)[0] > 0.7
+    with pytest.raises(ValueError, match="exclude_body"):
+        VisibilityModel(e.model, e.part.mesh, e.ids.object_body, cfg, exclude_body=e.model.nbody)
+
+
 def test_the_shipped_map_is_this_workcells_and_agrees_with_the_ik(sweep_env):
     wc = sweep_env.workcell
     assert PACKAGED_MAP.is_file(), "python -m activepose_envs.reachability_map --package-data writes it"
@@ -146,6 +218,8 @@ def test_bad_settings_are_refused_with_what_to_fix(sweep_env):
         PlannerConfig(replan_every=0)
     with pytest.raises(ValueError, match="horizon_s"):
         PlannerConfig(horizon_s=())
+    with pytest.raises(ValueError, match="rollout_steps"):
+        PlannerConfig(rollout_steps=-1)
     with pytest.raises(ValueError, match="standoffs"):
         ReachabilityMapConfig(standoffs=(0.1,))
     with pytest.raises(ValueError, match="built-in"):

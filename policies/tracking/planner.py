@@ -7,30 +7,42 @@ loses the part although clear, reachable views exist. This demonstrator plans in
 * **Views.** Every ``replan_every`` control steps it weighs holding the current view against the
   lattice views of the camera reachability map (:mod:`activepose_envs.reachability_map`: 32
   directions over the hemisphere x 2 standoffs), anchored at the part's planned position.
-* **Look-ahead.** It is the teleoperator, so it reads the plan (privileged, like the expert's
-  ``anticipation="plan"``): for each option it follows the camera's path there (an orbit about the
-  part at ``max_dir_step`` per step, the standoff at ``max_standoff_step``, no faster than the
-  map's joints allow at ``joint_velocity``) over ``horizon_s``, and at each instant places the part
-  and the manipulation arm where the plan puts them and ray casts the part's visible fraction
-  (:meth:`~activepose_envs.visibility.VisibilityModel.visible_fractions`, against the cell's and
-  the arms' collision geoms; the sensing arm stays where it is for the rays).
-* **Score.** The mean visible fraction over the instants (capped at ``visible_cap``: beyond it more
-  is not better), minus ``w_travel`` per second to get there, minus ``w_standoff`` per metre off
-  the preferred standoff. An option the map says the arm cannot reach at some instant, or where the
-  sensing arm at the map's joints would touch the manipulation arm or the part at the end of the
-  look-ahead, is out.
-* **Commitment.** It keeps its committed option unless another scores ``hysteresis`` more, or the
-  committed one falls below ``min_visible`` at some instant (so it does not dither).
+* **Look-ahead (coarse).** It is the teleoperator, so it reads the plan (privileged, like the
+  expert's ``anticipation="plan"``): for each option it follows an idealised camera path there (an
+  orbit about the part at ``max_dir_step`` per step, the standoff at ``max_standoff_step``, no
+  faster than the map's joints allow at ``joint_velocity``) over ``horizon_s``, and at each instant
+  places the part and the manipulation arm where the plan puts them and ray casts the part's
+  visible fraction (:meth:`~activepose_envs.visibility.VisibilityModel.visible_fractions`, against
+  the cell's and the arms' collision geoms, the camera's own housing left out; the sensing arm
+  stays where it is for the rays). Score: the mean visible fraction (capped at ``visible_cap``),
+  minus ``w_travel`` per second to get there, minus ``w_standoff`` per metre off the preferred
+  standoff. An option the map says the arm cannot reach at some instant, or where the sensing arm
+  at the map's joints would touch the manipulation arm or the part at the end of the look-ahead,
+  is out. This ranks the options; it does not decide.
+* **Rollouts (the decision).** The idealised path is not the one flown: the env's IK clips a step
+  at the joint velocity limit, the servos lag, an arm driven into the other stalls, and the
+  occlusion board sweeps across whatever line of sight the camera has. So the committed option,
+  and then the best-ranked others, are simulated (:meth:`PlanningDemonstrator.rollout`:
+  ``rollout_steps`` control steps of :meth:`PlanningDemonstrator.command`, the env's own IK step and
+  physics step on a copy of its state, the board on its schedule, the env's own visibility test).
+  The committed option is kept while its rollout has no invalid frame, sees the part at
+  ``min_visible`` or more on average and no option ranks ``hysteresis`` higher; otherwise up to
+  ``rollout_options`` others are rolled out best-first (``rollout_options_lost`` while every
+  rollout loses the part), and the best rollout wins: its mean capped visible fraction, less the
+  standoff penalty and ``w_blind`` per share of invalid frames; a rollout with the part out of the
+  image or more than ``max_blind_steps`` invalid frames in a row ranks after every one that keeps
+  it. The physics is deterministic, so the committed option's trace stays true while it is flown:
+  each plan extends it by ``replan_every`` steps instead of simulating it again.
 * **Execution.** Every step it orbits from where the camera *is* towards the committed view (backing
   off first when the part is closer than ``min_distance``) and aims between the part now and its
   planned position ``lookahead`` ahead (the expert's ``aim="swing"``), each step capped in
-  translation and rotation; the env's IK executes the flange target within the joint velocity limits.
+  translation and rotation (:meth:`PlanningDemonstrator.command`, which the rollouts run too); the
+  env's IK executes the flange target within the joint velocity limits.
 
-Its cost is one plan per ``replan_every`` steps (65 options x 4 instants of ray casts, no IK):
-16 ms of planning per control step and recording at about 5x real time on a 2-core machine where
-the shipped tracker's inference takes 29 ms; 42 ms per step on a 2-core machine about 4x slower
-(``benchmarks.tracking --methods planner`` reports the policy time per step; the measurements are
-in ``docs/experiments/tracking.md``).
+Its cost per control step (``benchmarks.tracking --methods planner`` reports it; the measurements
+are in ``docs/experiments/tracking.md``): a third of a coarse plan (65 options x 4 instants of ray
+casts) and of the rollouts (steady state: the committed trace extended by 3 steps, ~5 ms per
+simulated step: 3 IK iterations, 50 physics steps and one visibility test).
 """
 
 from __future__ import annotations
