@@ -49,7 +49,7 @@ METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "ex
                  "diffusion": "Ours (diffusion)", "diffusion_paper": "Ours, the paper's Alg. 2 execution"}
 DIFFUSION_METHODS = ("diffusion", "diffusion_paper")
 #: Bumped when the planning demonstrator's behaviour changes: its earlier trials are not reused.
-PLANNER_TRIALS_VERSION = 3
+PLANNER_TRIALS_VERSION = 4
 
 _ENVS: dict = {}
 _TRACKERS: dict = {}

@@ -13,7 +13,7 @@ loses the part although clear, reachable views exist. This demonstrator plans in
   faster than the map's joints allow at ``joint_velocity``) over ``horizon_s``, and at each instant
   places the part and the manipulation arm where the plan puts them and ray casts the part's
   visible fraction (:meth:`~activepose_envs.visibility.VisibilityModel.visible_fractions`, against
-  the cell's and the arms' collision geoms, the camera's own housing left out; the sensing arm
+  the cell's and the arms' visual geoms, the camera's own housing left out; the sensing arm
   stays where it is for the rays). Score: the mean visible fraction (capped at ``visible_cap``),
   minus ``w_travel`` per second to get there, minus ``w_standoff`` per metre off the preferred
   standoff. An option the map says the arm cannot reach at some instant, or where the sensing arm
@@ -86,10 +86,12 @@ class PlannerConfig:
     max_roll_step: float = 0.05
     joint_velocity: float = 2.0  # rad/s (the env's sensing_max_velocity)
     visibility_points: int = 48  # surface samples of the planning visibility model
+    ray_groups: tuple[int, ...] = (0, 1, 2)  # geom groups its rays test (the visual geoms; (0, 3): collision geoms)
     check_contacts: bool = True
     rollout_steps: int = 15  # control steps each checked option's execution is simulated (0: no rollouts)
     rollout_options: int = 3  # at most this many options besides the committed one are rolled out per plan
     rollout_options_lost: int = 8  # ... or this many while every rollout so far loses the part
+    rollout_memory_steps: int = 6  # an option whose rollout lost to a clean committed one is not rolled out again for this long
     max_blind_steps: int = 8  # a rollout with a longer run of invalid frames (or the part out of the image) loses it
     w_blind: float = 1.0  # score per share of the rollout's frames the tracker would find invalid
     rollout_occluder: bool = True  # rollouts sweep the occlusion board on its schedule (privileged, like the plan)
@@ -133,6 +135,7 @@ class _Trace:
     vis: list = field(default_factory=list)
     fov: list = field(default_factory=list)
     qpos: list = field(default_factory=list)
+    lost: bool = False  # it lost the part at its last step and is not simulated on
 
 
 @dataclass
@@ -177,12 +180,15 @@ class PlanningDemonstrator:
         self._traces: list[_Trace] = []  # this plan's rollouts
         self._spare: list[mujoco.MjData] = []  # physics copies for rollouts
         self._planning = False
+        self._beaten: dict[int, int] = {}  # option -> the env step its rollout lost to the committed one
+        self._beaten_by = -1
         # rays against the cell and the arms' collision geoms (convex, a little larger than the
         # visual meshes: a conservative and several times cheaper occlusion test)
-        # the camera's own mount and housing are left out of the rays: a look-ahead eye a few
-        # centimetres from the camera would otherwise start inside the housing's box
+        # the rays test what the camera sees (the visual geoms, as the env's own test does; about half
+        # the cost per ray of the arms' collision meshes here); the camera's own mount and housing are
+        # left out: a look-ahead eye a few centimetres from the camera would otherwise start inside it
         self._vis = VisibilityModel(m, e.part.mesh, e.ids.object_body,
-                                    VisibilityConfig(n_points=config.visibility_points, geom_groups=(0, 3)),
+                                    VisibilityConfig(n_points=config.visibility_points, geom_groups=config.ray_groups),
                                     exclude_body=int(m.cam_bodyid[e.ids.wrist_cam]))
         self._sensing_geoms = geom_mask(m, [g for g in mink.get_subtree_geom_ids(m, e.ids.sensing_base_body)
                                             if m.geom_contype[g] or m.geom_conaffinity[g]])
@@ -263,10 +269,13 @@ class PlanningDemonstrator:
                     contact[c] = arm_contacts(e.model, d, self._sensing_geoms, self._other_geoms)
             d.qpos[qadr] = q_now  # the rays: the sensing arm where it is (it rarely hides its own camera)
             mujoco.mj_kinematics(e.model, d)
-            done = np.minimum(1.0, t * hz / np.maximum(steps_needed[cand], 1e-9))
-            dvec = np.array([_slerp_dir(self._dir, cand_dir[c], float(sh)) for c, sh in zip(cand, done)])
-            eyes = p[None] + (self._r + done * (cand_r[cand] - self._r))[:, None] * dvec
-            visible[i, cand] = self._vis.visible_fractions(d, eyes, p, e.wrist_K_full, static=False)
+            # one ray test per direction: its standoffs share it (the rollouts judge the distance)
+            rep = cand[np.unique(cand // S, return_index=True)[1]]
+            done = np.minimum(1.0, t * hz / np.maximum(steps_needed[rep], 1e-9))
+            dvec = np.array([_slerp_dir(self._dir, cand_dir[c], float(sh)) for c, sh in zip(rep, done)])
+            eyes = p[None] + (self._r + done * (cand_r[rep] - self._r))[:, None] * dvec
+            vis_rep = self._vis.visible_fractions(d, eyes, p, e.wrist_K_full, static=False)
+            visible[i, cand] = vis_rep[np.searchsorted(rep // S, cand // S)]
         valid = ok & ~contact
         if not valid.any():
             self.last_plan = None
@@ -330,9 +339,14 @@ class PlanningDemonstrator:
         # The committed option is judged by its rollout alone (the map's reach and the look-ahead's
         # end-point contact check are the coarse model the rollout replaces).
         rollouts[committed] = r = self.rollout(view_of(committed))
-        if not r.lost and r.n_invalid == 0 and r.visible.mean() >= cfg.min_visible \
-                and (not order or score[order[0]] <= score[committed] + cfg.hysteresis):
-            return committed, False
+        clean = not r.lost and r.n_invalid == 0 and r.visible.mean() >= cfg.min_visible
+        if committed != self._beaten_by:
+            self._beaten, self._beaten_by = {}, committed
+        t = self.env._t
+        if clean:  # options whose rollout lost to this clean committed one lately are not rolled out again
+            order = [c for c in order if t - self._beaten.get(c, -10**9) >= cfg.rollout_memory_steps]
+            if not order or score[order[0]] <= score[committed] + cfg.hysteresis:
+                return committed, False
         tried = 0
         for c in order:
             kept = any(not x.lost for x in rollouts.values())
@@ -348,6 +362,8 @@ class PlanningDemonstrator:
         best = max(nets, key=nets.get)
         if best != committed and nets[committed] >= nets[best] - cfg.hysteresis and not rollouts[committed].lost:
             best = committed
+        if best == committed and clean:
+            self._beaten.update({c: t for c in rollouts if c != committed})
         return best, best != committed
 
     def rollout(self, view: tuple[int, int] | None, steps: int | None = None) -> "Rollout":
@@ -368,7 +384,7 @@ class PlanningDemonstrator:
         e, cfg = self.env, self.config
         n = cfg.rollout_steps if steps is None else int(steps)
         tr = self._trace
-        if tr is not None and tr.view == view and tr.t0 < e._t <= tr.t0 + len(tr.qpos) \
+        if tr is not None and not tr.lost and tr.view == view and tr.t0 < e._t <= tr.t0 + len(tr.qpos) \
                 and np.allclose(tr.qpos[e._t - tr.t0 - 1], e.data.qpos, atol=1e-7):
             del tr.vis[: e._t - tr.t0], tr.fov[: e._t - tr.t0], tr.qpos[: e._t - tr.t0]
             tr.t0 = e._t
@@ -385,7 +401,8 @@ class PlanningDemonstrator:
             self._spare.append(tr.data)
         vis = np.zeros(n)
         fov = np.zeros(n, dtype=bool)
-        vis[:], fov[:] = tr.vis[:n], tr.fov[:n]
+        m = min(n, len(tr.vis))  # a trace that lost the part is not simulated on: the rest counts as unseen
+        vis[:m], fov[:m] = tr.vis[:m], tr.fov[:m]
         ok = fov & (vis >= e.config.min_visible_fraction)
         run, lost_at = 0, -1
         for j in range(n):
@@ -396,13 +413,20 @@ class PlanningDemonstrator:
         return Rollout(vis, fov, int((~ok).sum()), lost_at)
 
     def _extend(self, tr: "_Trace", n: int) -> None:
-        """Simulate ``tr`` on until it covers ``n`` steps."""
+        """Simulate ``tr`` on until it covers ``n`` steps or loses the part (out of the image, or more
+        than ``max_blind_steps`` invalid frames in a row)."""
         e, cfg = self.env, self.config
         hz = e.config.control_hz
         d = tr.data
         site = e.ids.wrist_site
         board = cfg.rollout_occluder
-        while len(tr.vis) < n:
+        min_vis = e.config.min_visible_fraction
+        run = 0
+        for v, f in zip(reversed(tr.vis), reversed(tr.fov)):
+            if f and v >= min_vis:
+                break
+            run += 1
+        while len(tr.vis) < n and not tr.lost:
             k = tr.t0 + len(tr.vis)
             T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
             p_now = d.xpos[e.ids.object_body].copy()
@@ -422,6 +446,8 @@ class PlanningDemonstrator:
             tr.vis.append(v.visible_fraction)
             tr.fov.append(v.in_fov)
             tr.qpos.append(d.qpos.copy())
+            run = 0 if (v.in_fov and v.visible_fraction >= min_vis) else run + 1
+            tr.lost = (not v.in_fov) or run > cfg.max_blind_steps
 
     # ------------------------------------------------------------------ policy API
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
@@ -431,12 +457,13 @@ class PlanningDemonstrator:
         self._k = 0
         self.last_plan = None
         self.plans = []
-        self._drop_trace()
+        self._forget_rollouts()
 
-    def _drop_trace(self) -> None:
+    def _forget_rollouts(self) -> None:
         if self._trace is not None:
             self._spare.append(self._trace.data)
             self._trace = None
+        self._beaten, self._beaten_by = {}, -1
 
     def _from_camera(self) -> None:
         """The viewing direction and distance from where the camera is now."""
@@ -451,7 +478,7 @@ class PlanningDemonstrator:
         self._from_camera()
         self._view = None
         self._planned = False
-        self._drop_trace()
+        self._forget_rollouts()
 
     def act(self, obs: dict[str, Any]) -> NDArray[np.float64]:
         if self._dir is None:
