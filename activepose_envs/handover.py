@@ -53,6 +53,8 @@ if TYPE_CHECKING:  # the task settings live with the env
 #: Joint travel (rad, largest joint) between the configurations a sampled route's segment is
 #: checked at (:meth:`HandoverPlanner.sensing_route`).
 ROUTE_CHECK_RAD = 0.05
+#: samples one sampled camera route may draw (RRT-Connect; ~0.1 ms per checked configuration)
+ROUTE_SAMPLES = 600
 
 #: One scored tracking view: ``(score, q_view, text, socket visibility, worst peg visibility)``.
 ScoredView = tuple[float, NDArray, str, float, float]
@@ -310,9 +312,15 @@ class HandoverPlanner:
                 views.append((el, a, res.q))
         # the first view with a straight or home route; only then a sampled route, in the same order
         q_now = self.data.qpos[ids.sensing_qpos].copy()
+        budget = self.config.survey_sample_budget  # sampled routes of all views together (bounds the time)
         for sample in (False, True):
             for el, a, q in views:
-                route = self.sensing_route(q_now, q, sample=sample)
+                if sample and budget < 1:
+                    return "no survey view with a clear path within the sampling budget (the camera stays)"
+                stats: dict = {}
+                route = self.sensing_route(q_now, q, sample=sample, max_samples=min(ROUTE_SAMPLES, budget),
+                                           stats=stats)
+                budget -= stats.get("samples", 0)
                 if route is not None:  # a view whose joint path would push through the other arm is passed over
                     self.move_sensing(route)
                     how = ("" if len(route) == 2 else ", via home" if not sample else
@@ -320,13 +328,15 @@ class HandoverPlanner:
                     return f"ok (azimuth {np.degrees(a):.0f} deg, elevation {el} deg{how})"
         return "no feasible survey view with a clear path (the camera stays)"
 
-    def sensing_route(self, q0: NDArray, q1: NDArray, sample: bool = True) -> list[NDArray] | None:
+    def sensing_route(self, q0: NDArray, q1: NDArray, sample: bool = True, max_samples: int = ROUTE_SAMPLES,
+                      stats: dict | None = None) -> list[NDArray] | None:
         """Collision-free joint waypoints of the sensing arm from ``q0`` to ``q1`` (each segment a
         straight joint path, checked by :meth:`sensing_path_free`): the straight path, else one
         through its home posture (as ``Estimation-v0``'s planned motion), else, with ``sample``, a
         sampled route (:func:`~activepose_envs.motion_planning.rrt_connect`, seeded, so a trial
         replays exactly: a camera left close beside the manipulation arm has few clear
-        directions); ``None`` when none is found."""
+        directions; at most ``max_samples`` samples, their count written to ``stats["samples"]``);
+        ``None`` when none is found."""
         free = self.sensing_path_free
         if free(q0, q1):
             return [q0, q1]
@@ -341,7 +351,8 @@ class HandoverPlanner:
 
         ik = self.camera_ik
         return rrt_connect(np.asarray(q0, dtype=float), np.asarray(q1, dtype=float), segment_free,
-                           ik.joint_lower, ik.joint_upper, np.random.default_rng(0))
+                           ik.joint_lower, ik.joint_upper, np.random.default_rng(0), max_samples=max_samples,
+                           stats=stats)
 
     def park_camera(self) -> bool:
         """Move the sensing arm to its home posture along a clear route (:meth:`sensing_route`);

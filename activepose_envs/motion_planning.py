@@ -42,21 +42,27 @@ class _Tree:
 
 def rrt_connect(q_start: NDArray, q_goal: NDArray, segment_free: SegmentFree, lower: NDArray, upper: NDArray,
                 rng: np.random.Generator, step: float = 0.3, max_samples: int = 600,
-                shortcuts: int = 60) -> list[NDArray[np.float64]] | None:
+                shortcuts: int = 60, stats: dict | None = None) -> list[NDArray[np.float64]] | None:
     """A collision-free joint path ``[q_start, ..., q_goal]`` (each consecutive pair a segment
     ``segment_free`` accepts), or ``None`` when ``max_samples`` samples did not connect the two
     trees. ``step``: the longest joint-space extension (radians, Euclidean); ``lower``/``upper``:
-    the joint limits samples are drawn within; ``shortcuts``: smoothing attempts on the result."""
+    the joint limits samples are drawn within; ``shortcuts``: smoothing attempts on the result;
+    ``stats``: receives ``"samples"``, the number drawn (a caller sharing one budget across
+    searches subtracts it)."""
     q_start, q_goal = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
     lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     if not (q_start.shape == q_goal.shape == lower.shape == upper.shape):
         raise ValueError("rrt_connect: start, goal and joint limits must have the same shape")
     if step <= 0 or max_samples < 1:
         raise ValueError(f"rrt_connect needs step > 0 and max_samples >= 1, got {step} and {max_samples}")
+    if stats is not None:
+        stats["samples"] = 0
     if segment_free(q_start, q_goal):
         return [q_start, q_goal]
     a, b = _Tree(q_start), _Tree(q_goal)
     for _ in range(max_samples):
+        if stats is not None:
+            stats["samples"] += 1
         q_rand = rng.uniform(lower, upper)
         i_new = _extend(a, q_rand, segment_free, step)
         if i_new is not None:

@@ -108,8 +108,10 @@ def _setup(method_name: str, job: dict):
 #: straight or home route is clear the camera's route is sampled (RRT-Connect; v17 seeds 28, 51
 #: and 56: the camera was left beside the manipulation arm, the grasp's hand could not pass it),
 #: the contact checks select contacts as arrays, and the default agent redraws G rather than move
-#: where it predicts to see nothing: all are rerun.
-RESULTS_VERSION = 18
+#: where it predicts to see nothing: all are rerun. 19: the survey view's sampled camera routes
+#: share one budget of 1,200 samples over all its candidate views (the worst case was a full
+#: search per view).
+RESULTS_VERSION = 19
 #: Methods whose trials an earlier version still stands for (nothing they run changed since).
 METHOD_VERSIONS: dict[str, int] = {}
 

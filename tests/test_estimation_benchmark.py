@@ -75,7 +75,7 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     # method: none carries an earlier version's trials; a carried method keeps the version it names
     from benchmarks import assembly
 
-    assert ASM_V == 18
+    assert ASM_V == 19
     for m in ("activepose", "activepose_paper", "random_nbv+pose_servo", "fixed_view+pose_servo", "oracle+pose_servo"):
         assert version_of(m) == ASM_V
     monkeypatch.setitem(assembly.METHOD_VERSIONS, "fixed_view+pose_servo", 4)

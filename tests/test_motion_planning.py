@@ -34,7 +34,10 @@ def test_finds_a_clear_path_through_the_only_opening_and_replays_exactly():
 
 def test_returns_none_when_no_path_exists_and_the_straight_path_when_clear():
     start, goal = np.array([-0.8, 0.0]), np.array([0.8, 0.0])
-    assert rrt_connect(start, goal, wall_free(gap=False), LO, HI, np.random.default_rng(0), max_samples=200) is None
+    stats: dict = {}
+    assert rrt_connect(start, goal, wall_free(gap=False), LO, HI, np.random.default_rng(0), max_samples=200,
+                       stats=stats) is None
+    assert stats["samples"] == 200, "a failed search reports the samples it spent (a shared budget subtracts them)"
     path = rrt_connect(start, goal, lambda a, b: True, LO, HI, np.random.default_rng(0))
     assert len(path) == 2
 

@@ -315,3 +315,33 @@ def test_a_camera_boxed_in_beside_the_other_arm_gets_home_along_a_sampled_route(
     assert all(pl.sensing_path_free(a, b, n=40) for a, b in zip(route[:-1], route[1:]))
     assert pl.park_camera()
     assert np.allclose(e.data.qpos[e.ids.sensing_qpos], q_home, atol=0.05)
+
+
+def test_the_survey_views_sampled_routes_share_one_budget(env, monkeypatch):
+    """Where no candidate survey view has a clear route at all, the sampled routes of all views
+    together draw at most ``survey_sample_budget`` samples, and the camera then stays (a boxed-in
+    camera costs seconds, not a full sampled search per view)."""
+    from activepose_envs.envs.peg_in_hole import PegInHoleConfig
+    from activepose_envs.geometry import make_pose
+
+    env.reset(seed=3)
+    e = env.unwrapped
+    pl = e.planner
+    spent = []
+    route = pl.sensing_route
+
+    def counted(q0, q1, sample=True, max_samples=600, stats=None):
+        out = route(q0, q1, sample=sample, max_samples=max_samples, stats=stats)
+        spent.append(stats.get("samples", 0))
+        return out
+
+    monkeypatch.setattr(pl, "sensing_path_free", lambda a, b, n=16: False)  # every joint path blocked
+    monkeypatch.setattr(pl, "sensing_route", counted)
+    q0 = e.data.qpos[e.ids.sensing_qpos].copy()
+    b = e.ids.object_body
+    msg = pl.survey_view(make_pose(e.data.xmat[b].reshape(3, 3), e.data.xpos[b]), e._socket_prior)
+    assert "budget" in msg, msg
+    assert sum(spent) == pl.config.survey_sample_budget, spent
+    assert np.allclose(e.data.qpos[e.ids.sensing_qpos], q0), "the camera must stay where it was"
+    with pytest.raises(ValueError, match="survey_sample_budget"):
+        PegInHoleConfig(survey_sample_budget=-1)

@@ -125,6 +125,9 @@ class PegInHoleConfig:
     lift_height: float = 0.12
     carry_hover: float = 0.07  # m: the carry ends with the peg tip this far above the nominal hole mouth
     survey_standoff: float = 0.45  # m: the wrist camera's view of peg and socket during the pick
+    #: samples the survey view's sampled camera routes may draw over all its candidate views together
+    #: (each at most ``handover.ROUTE_SAMPLES``): a camera boxed in everywhere stays within seconds
+    survey_sample_budget: int = 1200
     #: m: camera distances of the first insertion-tracking view, searched in turn (the next only
     #: when the earlier ones give no view that sees enough of both peg and socket); the view
     #: chosen before the carry uses the first only (a poor one sends the carry first)
@@ -148,6 +151,9 @@ class PegInHoleConfig:
         if not self.tracking_standoffs or any(not (0.0 < d < 1.5) for d in self.tracking_standoffs):
             raise ValueError(f"tracking_standoffs must be one or more camera distances in metres in (0, 1.5), "
                              f"got {self.tracking_standoffs!r}")
+        if self.survey_sample_budget < 0:
+            raise ValueError(f"survey_sample_budget must be >= 0 samples (0: straight or via-home routes only), "
+                             f"got {self.survey_sample_budget}")
 
 
 #: The workcell of this task: the peg's workspace kept clear of the socket region (y > -0.1),
