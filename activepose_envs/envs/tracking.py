@@ -445,8 +445,6 @@ class TrackingEnv(gym.Env):
         q0_s = self.data.qpos[self.ids.sensing_qpos].copy()
         self.advance(self.data, res.q, self._t)
         self._t += 1
-        self._update_occluder(self._t)
-        mujoco.mj_forward(self.model, self.data)
         T, valid, tinfo = self._track()
         self._invalid_run = 0 if valid else self._invalid_run + 1
         pose_loss = (self._invalid_run > self.config.max_invalid) or not tinfo["in_fov"]
@@ -466,8 +464,9 @@ class TrackingEnv(gym.Env):
         """One control step of physics on ``data`` (the env's own state, or a planner's copy of it,
         ``mujoco.mj_copyData``): the sensing arm's servos are streamed from where its joints are to
         ``q_sensing`` and the manipulation arm's from its planned joints at step ``k`` to ``k + 1``,
-        over ``n_substeps`` physics steps, the occlusion board sweeping as it does (``occluder=False``:
-        it stays where it is, e.g. parked by a look-ahead)."""
+        over ``n_substeps`` physics steps, the occlusion board sweeping as it does and placed for step
+        ``k + 1`` at the end (``occluder=False``: it stays where it is, e.g. parked by a look-ahead),
+        then ``mj_forward``."""
         ids = self.ids
         q0_s = data.qpos[ids.sensing_qpos].copy()
         q1_s = np.asarray(q_sensing, dtype=float)
@@ -479,6 +478,9 @@ class TrackingEnv(gym.Env):
             if occluder and self._occlusion is not None and i % 10 == 0:
                 self._update_occluder(k + s, data)
             mujoco.mj_step(self.model, data)
+        if occluder:
+            self._update_occluder(k + 1, data)
+        mujoco.mj_forward(self.model, data)
 
     def render(self):
         if self.render_mode != "rgb_array":

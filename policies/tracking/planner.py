@@ -427,23 +427,20 @@ class PlanningDemonstrator:
             if f and v >= min_vis:
                 break
             run += 1
+        self._sync()  # the scratch state for the plan's part positions (only its manipulation arm moves)
+        T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
         while len(tr.vis) < n and not tr.lost:
             k = tr.t0 + len(tr.vis)
-            T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
             p_now = d.xpos[e.ids.object_body].copy()
-            self._sync()
             _, p_fut = self._planned_state(k + int(round(cfg.lookahead * hz)))
             _, p_next = self._planned_state(k + 1)
             T_target = self.command(T_wc, p_now, p_next, p_fut, tr.view)
             res = e.sensing_ik.step_towards(e.T_base_world @ T_target @ T_C_E, d.qpos, e.dt,
                                             e.config.sensing_max_velocity, e.config.ik_iterations)
             e.advance(d, res.q, k, occluder=board)
-            if board:
-                e._update_occluder(k + 1, d)
-            mujoco.mj_forward(e.model, d)
+            T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
             # the env's own visibility test (visual geoms): the rollout sees what its tracker will
-            v = e.visibility.compute(d, make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy()),
-                                     e.wrist_K_full)
+            v = e.visibility.compute(d, T_wc, e.wrist_K_full)
             tr.vis.append(v.visible_fraction)
             tr.fov.append(v.in_fov)
             tr.qpos.append(d.qpos.copy())
