@@ -3,7 +3,7 @@
     python -m benchmarks.tracker_fit --dataset-root data/heldout --repo-id local/heldout
         [--checkpoint policies/tracking/pretrained/diffusion_tracker/pretrained_model ...] [--every 5] [--episodes N]
         [--seed 0] [--out benchmarks/results/tracker_fit.md]
-        [--ridge-train-root data/train --ridge-train-repo-id local/train]
+        [--ridge-train-root data/train --ridge-train-repo-id local/train | --ridge-holdout 4]
 
 Closed-loop success (``benchmarks.tracking``) mixes how well the model fits the expert with how
 its errors compound. This measures the first: at every ``--every``-th frame ``t`` of each
@@ -23,7 +23,9 @@ ridge regression from the same ``H``-frame history (every pose in the current fl
 the ``K`` targets, fitted on that dataset (every 2nd frame) and scored like a checkpoint, beside
 "hold" (every target = the current flange pose, whose error at ``t+K`` is the expert's motion).
 A diffusion sample of a perfectly fitted model is expected at about sqrt(2) x the regression's
-error where the targets scatter around a mean.
+error where the targets scatter around a mean. ``--ridge-holdout N`` fits the regression on the
+dataset's own episodes except every N-th and scores it on every N-th, per task (scenario): how
+predictable one demonstrator's targets are, to compare demonstrators recorded on the same seeds.
 """
 
 from __future__ import annotations
@@ -110,11 +112,13 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
             "by_task": by_task, "seconds": time.perf_counter() - t0}
 
 
-def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int) -> tuple[np.ndarray, np.ndarray]:
+def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int,
+             with_index: bool = False) -> tuple[np.ndarray, ...]:
     """Features ``(N, 19 H + 12)`` and targets ``(N, K, 9)`` of every ``every``-th window: the ``H``
     flange and part poses (part validity included) and the ``K`` targets in the current flange
     frame, plus the current flange pose (position centred on the plugin's ``workspace_center``,
-    R6D) absolutely."""
+    R6D) absolutely. ``with_index`` also returns each window's episode index, task name per
+    window."""
     from activepose_envs.geometry import invert, pose_to_vec9, vec9_to_pose
     from policies.tracking.lerobot_policy import ActivePoseDiffusionConfig
 
@@ -122,16 +126,60 @@ def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int) -> tu
     st, es = vec9_to_pose(d["state"]), d["env"]
     eo, ac = vec9_to_pose(es[:, :9]), vec9_to_pose(d["action"])
     center = np.r_[ActivePoseDiffusionConfig.workspace_center, np.zeros(6)]
-    X, Y = [], []
+    X, Y, E, T = [], [], [], []
     for hist, t, targets in _window_rows(d["episode"], H, K, every):
         inv = invert(st[t])
         f = [pose_to_vec9(inv @ st[hist]).ravel(), pose_to_vec9(inv @ eo[hist]).ravel(), es[hist, 9],
              pose_to_vec9(st[t]) - center, [1.0]]
         X.append(np.concatenate(f))
         Y.append(pose_to_vec9(inv @ ac[targets]))
+        E.append(int(d["episode"][t]))
+        T.append(d["tasks"].get(int(d["task_index"][t]), str(int(d["task_index"][t]))))
     if not X:
         raise ValueError(f"{root}: no episode is longer than H + K - 1 = {H + K - 1} frames")
+    if with_index:
+        return np.asarray(X), np.asarray(Y), np.asarray(E), np.asarray(T)
     return np.asarray(X), np.asarray(Y)
+
+
+def _ridge(X: np.ndarray, Y: np.ndarray, regularisation: float) -> np.ndarray:
+    """Ridge weights from features ``X`` to the targets' positions ``Y[..., :3]`` (flattened)."""
+    A = X.T @ X + regularisation * np.eye(X.shape[1])
+    return np.linalg.solve(A, X.T @ Y[..., :3].reshape(len(Y), -1))
+
+
+def _scores(P: np.ndarray, Y: np.ndarray) -> dict:
+    d = np.linalg.norm(P - Y[..., :3], axis=-1) * 1e3
+    return {"pos_first_mm": float(np.median(d[:, 0])), "pos_last_mm": float(np.median(d[:, -1])),
+            "pos_last_p90_mm": float(np.percentile(d[:, -1], 90)), "mse_mm2": float(np.mean(d ** 2))}
+
+
+def predictability_holdout(data: tuple[str, pathlib.Path], holdout: int = 4, H: int = 5, K: int = 10,
+                           every: int = 5, regularisation: float = 1e-2) -> dict:
+    """"hold" and a ridge regression (as :func:`predictability`) fitted on the dataset's windows of
+    every episode except every ``holdout``-th (episode index % holdout == holdout - 1; all frames)
+    and scored on every ``every``-th window of those held out: overall and per task."""
+    if holdout < 2:
+        raise ValueError(f"holdout={holdout}: hold out every N-th episode with N >= 2")
+    X, Y, E, T = _windows(data[1], data[0], H, K, 1, with_index=True)
+    test = E % holdout == holdout - 1
+    if test.all() or not test.any():
+        raise ValueError(f"{data[1]}: {len(np.unique(E))} episode(s): too few to hold out every {holdout}th "
+                         f"and fit on the rest (record at least {holdout} episodes)")
+    W = _ridge(X[~test], Y[~test], regularisation)
+    episodes, first = np.unique(E, return_index=True)  # windows come episode by episode
+    position = np.arange(len(E)) - first[np.searchsorted(episodes, E)]
+    te = test & (position % every == 0)
+    Xte, Yte, Tte = X[te], Y[te], T[te]
+    P = (Xte @ W).reshape(len(Xte), K, 3)
+    out = {"windows": len(Xte), "train_windows": int((~test).sum()),
+           "train_episodes": len(np.unique(E[~test])), "test_episodes": len(np.unique(E[test])),
+           "hold": _scores(np.zeros_like(Yte[..., :3]), Yte), "ridge": _scores(P, Yte), "by_task": {}}
+    for task in sorted(set(Tte)):
+        m = Tte == task
+        out["by_task"][task] = {"windows": int(m.sum()), "hold": _scores(np.zeros_like(Yte[m][..., :3]), Yte[m]),
+                                "ridge": _scores(P[m], Yte[m])}
+    return out
 
 
 def predictability(train: tuple[str, pathlib.Path], test: tuple[str, pathlib.Path], H: int = 5, K: int = 10,
@@ -140,13 +188,10 @@ def predictability(train: tuple[str, pathlib.Path], test: tuple[str, pathlib.Pat
     fitted on ``train`` (``(repo_id, root)`` each); see the module docstring."""
     Xtr, Ytr = _windows(train[1], train[0], H, K, 2)
     Xte, Yte = _windows(test[1], test[0], H, K, every)
-    A = Xtr.T @ Xtr + regularisation * np.eye(Xtr.shape[1])
-    W = np.linalg.solve(A, Xtr.T @ Ytr[..., :3].reshape(len(Ytr), -1))
+    W = _ridge(Xtr, Ytr, regularisation)
     out = {"windows": len(Xte), "train_windows": len(Xtr)}
     for name, P in (("hold", np.zeros_like(Yte[..., :3])), ("ridge", (Xte @ W).reshape(len(Xte), K, 3))):
-        d = np.linalg.norm(P - Yte[..., :3], axis=-1) * 1e3
-        out[name] = {"pos_first_mm": float(np.median(d[:, 0])), "pos_last_mm": float(np.median(d[:, -1])),
-                     "pos_last_p90_mm": float(np.percentile(d[:, -1], 90)), "mse_mm2": float(np.mean(d ** 2))}
+        out[name] = _scores(P, Yte)
     return out
 
 
@@ -164,9 +209,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ridge-train-root", type=pathlib.Path, default=None,
                     help="also score a ridge regression fitted on this dataset (how predictable the targets are)")
     ap.add_argument("--ridge-train-repo-id", default=None)
+    ap.add_argument("--ridge-holdout", type=int, default=None, metavar="N",
+                    help="also score a ridge regression fitted on this dataset's episodes except every N-th, "
+                         "on every N-th, per task")
     args = ap.parse_args(argv)
     if (args.ridge_train_root is None) != (args.ridge_train_repo_id is None):
         ap.error("--ridge-train-root and --ridge-train-repo-id go together")
+    if args.ridge_holdout is not None and args.ridge_train_root is not None:
+        ap.error("--ridge-holdout fits on the dataset itself: leave out --ridge-train-root")
+    if args.ridge_holdout is not None and args.ridge_holdout < 2:
+        ap.error("--ridge-holdout must be >= 2 (every N-th episode is held out)")
     if args.every < 1:
         ap.error("--every must be >= 1")
     if args.episodes is not None and args.episodes < 1:
@@ -178,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoints = args.checkpoint
     if checkpoints is None:  # the shipped one, unless only the regression was asked for
-        checkpoints = [] if args.ridge_train_root is not None else [str(DEFAULT_CHECKPOINT)]
+        only_ridge = args.ridge_train_root is not None or args.ridge_holdout is not None
+        checkpoints = [] if only_ridge else [str(DEFAULT_CHECKPOINT)]
     results = []
     for ckpt in checkpoints:
         try:
@@ -203,6 +256,19 @@ def main(argv: list[str] | None = None) -> int:
             r = pr[name]
             lines.append(f"| {label} | - | - | {pr['windows']} | {r['pos_first_mm']:.1f} | {r['pos_last_mm']:.1f} "
                          f"| {r['pos_last_p90_mm']:.1f} | - | - | - | - |")
+    if args.ridge_holdout is not None:
+        try:
+            pr = predictability_holdout((args.repo_id, args.dataset_root), args.ridge_holdout, every=args.every)
+        except ValueError as e:
+            ap.error(str(e))
+        lines += ["", f"Ridge regression fitted on {pr['train_episodes']} episodes ({pr['train_windows']} windows), "
+                  f"scored on the {pr['test_episodes']} held out (every {args.ridge_holdout}-th episode); position error (mm):",
+                  "", "| task | windows | hold t+K (median) | ridge t+1 (median) | ridge t+K (median) | (p90) |",
+                  "|---|---|---|---|---|---|"]
+        for task, b in [*pr["by_task"].items(), ("all", pr)]:
+            lines.append(f"| {task} | {b.get('windows', pr['windows'])} | {b['hold']['pos_last_mm']:.1f} "
+                         f"| {b['ridge']['pos_first_mm']:.1f} | {b['ridge']['pos_last_mm']:.1f} "
+                         f"| {b['ridge']['pos_last_p90_mm']:.1f} |")
     if results:
         lines += ["", "Flange displacement over the horizon per task (the model's last predicted pose vs the "
                   "expert's target a[t+K-1], both from the flange at t; gain = the model's displacement projected "

@@ -93,3 +93,42 @@ def test_predictability_scores_hold_and_a_regression_on_the_same_windows(tmp_pat
     # the first episode's windows alone: hold at t+K is its expert motion
     single = tracker_fit._windows(tmp_path / "d", "local/d", 5, 10, 2)[1][:len(moves)]
     np.testing.assert_allclose(np.linalg.norm(single[:, -1, :3], axis=-1) * 1e3, moves, rtol=1e-4, atol=1e-3)
+
+
+def test_holdout_predictability_fits_on_the_other_episodes_and_scores_per_task(tmp_path, capsys):
+    """--ridge-holdout N fits on every episode but each N-th and scores on those (per task): the
+    held-out windows are exactly the held-out episodes', and too few episodes are refused."""
+    from benchmarks import tracker_fit
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from policies.teleop.dataset import TASKS, DemoRecorder
+
+    rec = DemoRecorder(tmp_path / "d", "local/d", image_size=None)
+    for scenario, env_id in (("linear", "ActivePose/TrackLinear-v0"), ("circular", "ActivePose/TrackCircular-v0")):
+        env = gym.make(env_id, config=TrackingConfig(n_steps=40))
+        for seed in (1, 2):
+            rec.record_episode(env, ScriptedExpert(env, seed=seed), seed=seed, task=TASKS[scenario], keep_failed=True)
+        env.close()
+    rec.finalize()
+    lengths = np.bincount(np.asarray(LeRobotDataset("local/d", root=tmp_path / "d").hf_dataset["episode_index"]))
+    assert len(lengths) == 4
+    res = tracker_fit.predictability_holdout(("local/d", tmp_path / "d"), holdout=2, every=3)
+    # episodes 1 and 3 (one linear, one circular) held out; windows start at H - 1 = 4, end K - 1 = 9 early
+    assert res["test_episodes"] == 2 and res["train_episodes"] == 2
+    assert res["train_windows"] == sum(len(range(4, n - 10 + 1)) for n in lengths[[0, 2]])
+    assert res["windows"] == sum(len(range(4, n - 10 + 1, 3)) for n in lengths[[1, 3]])
+    assert set(res["by_task"]) == {TASKS["linear"], TASKS["circular"]}
+    assert sum(b["windows"] for b in res["by_task"].values()) == res["windows"]
+    for b in [res, *res["by_task"].values()]:
+        assert b["hold"]["pos_last_p90_mm"] >= b["hold"]["pos_last_mm"] > 0
+        assert np.isfinite(b["ridge"]["pos_last_mm"]) and b["ridge"]["pos_last_p90_mm"] >= b["ridge"]["pos_last_mm"]
+    with pytest.raises(ValueError, match="too few"):
+        tracker_fit.predictability_holdout(("local/d", tmp_path / "d"), holdout=5)
+    with pytest.raises(ValueError, match="N >= 2"):
+        tracker_fit.predictability_holdout(("local/d", tmp_path / "d"), holdout=1)
+    assert tracker_fit.main(["--dataset-root", str(tmp_path / "d"), "--repo-id", "local/d", "--ridge-holdout", "2",
+                             "--every", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "scored on the 2 held out (every 2-th episode)" in out and f"| {TASKS['circular']} |" in out
+    with pytest.raises(SystemExit):  # both ways of fitting at once
+        tracker_fit.main(["--dataset-root", str(tmp_path / "d"), "--repo-id", "local/d", "--ridge-holdout", "2",
+                          "--ridge-train-root", str(tmp_path / "d"), "--ridge-train-repo-id", "local/d"])
