@@ -112,13 +112,12 @@ def fit_errors(checkpoint: str, repo_id: str, root: pathlib.Path, every: int = 5
             "by_task": by_task, "seconds": time.perf_counter() - t0}
 
 
-def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int,
-             with_index: bool = False) -> tuple[np.ndarray, ...]:
+def _windows(root: pathlib.Path, repo_id: str, H: int, K: int,
+             every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Features ``(N, 19 H + 12)`` and targets ``(N, K, 9)`` of every ``every``-th window: the ``H``
     flange and part poses (part validity included) and the ``K`` targets in the current flange
     frame, plus the current flange pose (position centred on the plugin's ``workspace_center``,
-    R6D) absolutely. ``with_index`` also returns each window's episode index, task name per
-    window."""
+    R6D) absolutely; and each window's episode index and task."""
     from activepose_envs.geometry import invert, pose_to_vec9, vec9_to_pose
     from policies.tracking.lerobot_policy import ActivePoseDiffusionConfig
 
@@ -137,9 +136,7 @@ def _windows(root: pathlib.Path, repo_id: str, H: int, K: int, every: int,
         T.append(d["tasks"].get(int(d["task_index"][t]), str(int(d["task_index"][t]))))
     if not X:
         raise ValueError(f"{root}: no episode is longer than H + K - 1 = {H + K - 1} frames")
-    if with_index:
-        return np.asarray(X), np.asarray(Y), np.asarray(E), np.asarray(T)
-    return np.asarray(X), np.asarray(Y)
+    return np.asarray(X), np.asarray(Y), np.asarray(E), np.asarray(T)
 
 
 def _ridge(X: np.ndarray, Y: np.ndarray, regularisation: float) -> np.ndarray:
@@ -161,7 +158,7 @@ def predictability_holdout(data: tuple[str, pathlib.Path], holdout: int = 4, H: 
     and scored on every ``every``-th window of those held out: overall and per task."""
     if holdout < 2:
         raise ValueError(f"holdout={holdout}: hold out every N-th episode with N >= 2")
-    X, Y, E, T = _windows(data[1], data[0], H, K, 1, with_index=True)
+    X, Y, E, T = _windows(data[1], data[0], H, K, 1)
     test = E % holdout == holdout - 1
     if test.all() or not test.any():
         raise ValueError(f"{data[1]}: {len(np.unique(E))} episode(s): too few to hold out every {holdout}th "
@@ -186,8 +183,8 @@ def predictability(train: tuple[str, pathlib.Path], test: tuple[str, pathlib.Pat
                    every: int = 10, regularisation: float = 1e-2) -> dict:
     """Position errors (mm) at ``t+1`` and ``t+K`` on ``test`` of "hold" and of a ridge regression
     fitted on ``train`` (``(repo_id, root)`` each); see the module docstring."""
-    Xtr, Ytr = _windows(train[1], train[0], H, K, 2)
-    Xte, Yte = _windows(test[1], test[0], H, K, every)
+    Xtr, Ytr = _windows(train[1], train[0], H, K, 2)[:2]
+    Xte, Yte = _windows(test[1], test[0], H, K, every)[:2]
     W = _ridge(Xtr, Ytr, regularisation)
     out = {"windows": len(Xte), "train_windows": len(Xtr)}
     for name, P in (("hold", np.zeros_like(Yte[..., :3])), ("ridge", (Xte @ W).reshape(len(Xte), K, 3))):

@@ -405,13 +405,17 @@ class PlanningDemonstrator:
         m = min(n, len(tr.vis))  # a trace that lost the part is not simulated on: the rest counts as unseen
         vis[:m], fov[:m] = tr.vis[:m], tr.fov[:m]
         ok = fov & (vis >= e.config.min_visible_fraction)
-        run, lost_at = 0, -1
-        for j in range(n):
-            run = 0 if ok[j] else run + 1
-            if not fov[j] or run > cfg.max_blind_steps:
-                lost_at = j
-                break
-        return Rollout(vis, fov, int((~ok).sum()), lost_at)
+        return Rollout(vis, fov, int((~ok).sum()), self._lost_at(vis, fov))
+
+    def _lost_at(self, vis, fov) -> int:
+        """The first step at which a rollout loses the part (out of the image, or more than
+        ``max_blind_steps`` invalid frames in a row), ``-1`` if it keeps it."""
+        min_vis, run = self.env.config.min_visible_fraction, 0
+        for j, (v, f) in enumerate(zip(vis, fov)):
+            run = 0 if (f and v >= min_vis) else run + 1
+            if not f or run > self.config.max_blind_steps:
+                return j
+        return -1
 
     def _extend(self, tr: "_Trace", n: int) -> None:
         """Simulate ``tr`` on until it covers ``n`` steps or loses the part (out of the image, or more
@@ -421,12 +425,6 @@ class PlanningDemonstrator:
         d = tr.data
         site = e.ids.wrist_site
         board = cfg.rollout_occluder
-        min_vis = e.config.min_visible_fraction
-        run = 0
-        for v, f in zip(reversed(tr.vis), reversed(tr.fov)):
-            if f and v >= min_vis:
-                break
-            run += 1
         self._sync()  # the scratch state for the plan's part positions (only its manipulation arm moves)
         T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
         while len(tr.vis) < n and not tr.lost:
@@ -444,8 +442,7 @@ class PlanningDemonstrator:
             tr.vis.append(v.visible_fraction)
             tr.fov.append(v.in_fov)
             tr.qpos.append(d.qpos.copy())
-            run = 0 if (v.in_fov and v.visible_fraction >= min_vis) else run + 1
-            tr.lost = (not v.in_fov) or run > cfg.max_blind_steps
+            tr.lost = self._lost_at(tr.vis, tr.fov) >= 0  # no earlier step lost it: only this one can
 
     # ------------------------------------------------------------------ policy API
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
