@@ -81,6 +81,14 @@ def matrix_to_quat_wxyz(R: ArrayLike) -> FloatArray:
     return q if q[0] >= 0 else -q
 
 
+def cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """``np.cross`` of two 3-vectors, bit for bit, ~10x faster (no broadcasting machinery): for
+    per-step camera geometry in planners' inner loops."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def axis_angle_to_matrix(axis: ArrayLike, angle: float) -> FloatArray:
     """Rodrigues' formula; ``axis`` need not be normalised."""
     a = np.asarray(axis, dtype=float)
@@ -134,12 +142,12 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
         raise ValueError("look_at: eye and target coincide; the viewing direction is undefined")
     z /= n
     up = np.asarray(up, dtype=float)
-    x = np.cross(z, up)  # with y = z cross x this makes image y point along -up (down)
+    x = cross3(z, up)  # with y = z cross x this makes image y point along -up (down)
     if np.linalg.norm(x) < 1e-6:
         helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        x = np.cross(z, helper)
+        x = cross3(z, helper)
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    y = cross3(z, x)
     return make_pose(np.column_stack([x, y, z]), eye)
 
 

@@ -113,8 +113,9 @@ class VisibilityModel:
         unit = vec / dist_pts[:, None]
         k = len(vec)
         geomid, dist = self._geomid[:k], self._dist[:k]
+        # geoms beyond the farthest point cannot block any ray (a hit behind its point does not count)
         mujoco.mj_multiRay(self.model, data, np.asarray(eye, dtype=np.float64), np.ascontiguousarray(unit).ravel(),
-                           self._geomgroup, static, self.exclude_body, geomid, dist, None, k, cfg.max_depth * 2)
+                           self._geomgroup, static, self.exclude_body, geomid, dist, None, k, float(dist_pts.max()))
         hit_body = np.where(geomid >= 0, self.model.geom_bodyid[np.maximum(geomid, 0)], -1)
         return (hit_body != self.body) & (geomid >= 0) & (dist < dist_pts - cfg.hit_tolerance), hit_body
 

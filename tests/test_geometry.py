@@ -85,3 +85,12 @@ def test_rotation_log_round_trip(rng):
         w *= rng.uniform(0.01, 3.0) / np.linalg.norm(w)
         R = g.axis_angle_to_matrix(w, float(np.linalg.norm(w)))
         np.testing.assert_allclose(g.rotation_log(R), w, atol=1e-9)
+
+
+def test_cross3_is_numpys_cross_bit_for_bit(rng):
+    """Planners' inner loops use cross3; their decisions must not depend on which one ran."""
+    for scale in (1e-6, 1.0, 1e3):
+        for _ in range(500):
+            a, b = rng.normal(size=3) * scale, rng.normal(size=3)
+            assert np.array_equal(g.cross3(a, b), np.cross(a, b))
+    assert np.array_equal(g.cross3([1, 0, 0], [0, 1, 0]), [0.0, 0.0, 1.0])

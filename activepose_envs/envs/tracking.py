@@ -471,13 +471,19 @@ class TrackingEnv(gym.Env):
         q0_s = data.qpos[ids.sensing_qpos].copy()
         q1_s = np.asarray(q_sensing, dtype=float)
         q0_m, q1_m = self._q_manip[min(k, len(self._q_manip) - 1)], self._q_manip[min(k + 1, len(self._q_manip) - 1)]
-        for i in range(1, self.n_substeps + 1):
-            s = i / self.n_substeps
-            data.ctrl[ids.sensing_act] = q0_s + s * (q1_s - q0_s)
-            data.ctrl[ids.manip_act[:7]] = q0_m + s * (q1_m - q0_m)
-            if occluder and self._occlusion is not None and i % 10 == 0:
-                self._update_occluder(k + s, data)
-            mujoco.mj_step(self.model, data)
+        n = self.n_substeps
+        # the servo set-points of every substep at once (the same arithmetic as one at a time)
+        s = (np.arange(1, n + 1) / n)[:, None]
+        ctrl = np.repeat(data.ctrl[None], n, axis=0)
+        ctrl[:, ids.sensing_act] = q0_s + s * (q1_s - q0_s)
+        ctrl[:, ids.manip_act[:7]] = q0_m + s * (q1_m - q0_m)
+        board = occluder and self._occlusion is not None
+        m = self.model
+        for i in range(1, n + 1):
+            data.ctrl[:] = ctrl[i - 1]
+            if board and i % 10 == 0:
+                self._update_occluder(k + i / n, data)
+            mujoco.mj_step(m, data)
         if occluder:
             self._update_occluder(k + 1, data)
         mujoco.mj_forward(self.model, data)

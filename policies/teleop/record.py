@@ -38,6 +38,7 @@ import os
 import pathlib
 import signal
 import sys
+import time
 
 from .dataset import TASKS, DemoRecorder
 from .perturbation import ActionPerturbation, PerturbationConfig
@@ -230,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     bar = progress_bar(sum(max(0, args.episodes - progress.get(f"{args.object}/{sc}", {}).get("saved", 0))
                            for sc in scenarios), f"recording {args.object}", unit="episode")
 
+    sim_s, t_start = 0.0, time.perf_counter()  # simulated seconds of every episode tried, and the wall clock
+
     def say(msg: str) -> None:
         bar.clear()
         print(msg, flush=True)
@@ -269,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
                     say(f"{args.object} {sc}: seed {seed}: {'saved' if out.saved else 'discarded (pose-loss)'} "
                         f"({out.frames} frames)")
                 tries += 1
+                if args.teleop != "keyboard":
+                    sim_s += out.frames / env.unwrapped.config.control_hz
                 done["next_seed"] = seed + 1
                 if out_saved:
                     bar.update(1)
@@ -285,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bar.close()
         recorder.finalize()
+    wall = time.perf_counter() - t_start
+    if sim_s > 0:
+        print(f"recorded {sim_s:.0f} simulated s (every episode tried) in {wall:.0f} s: "
+              f"{sim_s / max(wall, 1e-9):.1f}x real time")
     print(f"dataset: {args.root.resolve()} ({recorder.num_episodes} episodes)")
     print(f"view it: lerobot-dataset-viz --repo-id {args.repo_id} --root {args.root} --episode-index 0")
     return 0

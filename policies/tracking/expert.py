@@ -53,7 +53,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.geometry import axis_angle_to_matrix, look_at, make_pose, pose_to_vec9, rotation_log
+from activepose_envs.geometry import axis_angle_to_matrix, cross3, look_at, make_pose, pose_to_vec9, rotation_log
 
 from .base import T_C_E
 
@@ -187,14 +187,14 @@ def _swing_capped(R0: NDArray, p_cam: NDArray, p_look: NDArray, max_angle: float
     z0 = R0[:, 2]
     z1 = p_look - p_cam
     z1 = z1 / max(float(np.linalg.norm(z1)), 1e-9)
-    axis = np.cross(z0, z1)
+    axis = cross3(z0, z1)
     ang = float(np.arccos(np.clip(z0 @ z1, -1.0, 1.0)))
     swing = min(ang, max_angle)
     R = axis_angle_to_matrix(axis, swing) @ R0 if np.linalg.norm(axis) > 1e-9 else R0.copy()
     budget = min(max_angle - swing, max_roll)
     if budget > 0:
         R_up = look_at(p_cam, p_cam + R[:, 2])[:3, :3]  # same axis, upright image
-        twist = float(np.arctan2(np.cross(R[:, 0], R_up[:, 0]) @ R[:, 2], R[:, 0] @ R_up[:, 0]))
+        twist = float(np.arctan2(cross3(R[:, 0], R_up[:, 0]) @ R[:, 2], R[:, 0] @ R_up[:, 0]))
         R = axis_angle_to_matrix(R[:, 2], float(np.clip(twist, -budget, budget))) @ R
     return R
 

@@ -57,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.contacts import geom_mask
-from activepose_envs.geometry import axis_angle_to_matrix, make_pose, pose_to_vec9
+from activepose_envs.geometry import axis_angle_to_matrix, cross3, make_pose, pose_to_vec9
 from activepose_envs.reachability_map import CameraReachabilityMap, ReachabilityMapConfig, arm_contacts
 from activepose_envs.visibility import VisibilityConfig, VisibilityModel
 
@@ -160,9 +160,9 @@ def _slerp_dir(a: NDArray, b: NDArray, s: float) -> NDArray:
         return a.copy()
     if s >= 1:
         return b.copy()
-    axis = np.cross(a, b)
+    axis = cross3(a, b)
     if np.linalg.norm(axis) < 1e-9:  # opposite: any perpendicular axis
-        axis = np.cross(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.cross(a, [1.0, 0.0, 0.0])
+        axis = cross3(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else cross3(a, [1.0, 0.0, 0.0])
     return axis_angle_to_matrix(axis, s * ang) @ a
 
 
