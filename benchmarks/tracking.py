@@ -49,7 +49,7 @@ METHOD_LABELS = {"pose_servo": "Pose-Servo", "world_camera": "World-Camera", "ex
                  "diffusion": "Ours (diffusion)", "diffusion_paper": "Ours, the paper's Alg. 2 execution"}
 DIFFUSION_METHODS = ("diffusion", "diffusion_paper")
 #: Bumped when the planning demonstrator's behaviour changes: its earlier trials are not reused.
-PLANNER_TRIALS_VERSION = 4
+PLANNER_TRIALS_VERSION = 5
 
 _ENVS: dict = {}
 _TRACKERS: dict = {}
@@ -130,7 +130,8 @@ def run_one(job: dict) -> dict:
     res = run_episode(env, policy, job["seed"])
     steps, act_s = res.steps, res.policy_s
     out = {**job, "success": res.success, "steps": steps, "cause": res.cause,
-           "env_steps_per_s": steps / max(res.wall_s - act_s, 1e-9), "policy_ms": act_s / steps * 1e3}
+           "env_steps_per_s": steps / max(res.wall_s - act_s, 1e-9), "policy_ms": act_s / steps * 1e3,
+           "real_time_x": steps / env.unwrapped.config.control_hz / max(res.wall_s, 1e-9)}
     if calls0 is not None:  # a model called once per k_h steps: latency per model call
         calls = max(policy.n_calls - calls0, 1)
         out["policy_calls"] = calls
@@ -350,6 +351,13 @@ def main(argv: list[str] | None = None) -> None:
     steps = [r["env_steps_per_s"] for r in results if r["method"] != "expert"]
     speed = f"median {np.median(steps):.0f} steps/s" if steps else "not measured (expert only)"
     extra = ""
+    rt = [r for r in results if r["method"] == "planner" and "real_time_x" in r]
+    if rt:
+        x = np.array([r["real_time_x"] for r in rt])
+        extra += (f"- planning demonstrator speed, the env's step included: median {np.median(x):.1f}x real time per "
+                  f"trial (p10 {np.percentile(x, 10):.1f}x, {len(x)} trials, "
+                  f"{args.workers if args.backend == 'process' else 'Ray'} workers at once); policy median "
+                  f"{np.median([r['policy_ms'] for r in rt]):.1f} ms per control step\n")
     diffusion_methods = [m for m in methods if m in DIFFUSION_METHODS]
     if diffusion_methods:
         from policies.tracking.diffusion import DEFAULT_CHECKPOINT

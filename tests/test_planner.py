@@ -123,18 +123,19 @@ def test_a_rollout_predicts_what_the_env_then_does(sweep_env, view):
 
 def test_the_committed_trace_is_extended_not_simulated_again(sweep_env):
     planner = PlanningDemonstrator(sweep_env)
+    r = planner.config.replan_every
     obs, info = sweep_env.reset(seed=SWEEP_SEED)
     planner.reset(obs, info)
-    for _ in range(7):  # plans at steps 0, 3, 6
+    for _ in range(2 * r + 1):  # plans at steps 0, r, 2r
         obs, *_ = sweep_env.step(planner.act(obs))
     trace = planner._trace
-    assert trace is not None and trace.t0 == 6 and trace.view == planner._view
+    assert trace is not None and trace.t0 == 2 * r and trace.view == planner._view
     fresh = PlanningDemonstrator(sweep_env, reach_map=planner.map).rollout(planner._view)
-    for _ in range(3):  # the next plan (step 9) reuses the trace when it keeps its option
+    for _ in range(r):  # the next plan (step 3r) reuses the trace when it keeps its option
         obs, *_ = sweep_env.step(planner.act(obs))
     if planner._view == trace.view and planner._trace is trace:
-        assert trace.t0 == 9 and len(trace.vis) >= planner.config.rollout_steps
-    np.testing.assert_allclose(fresh.visible[3:], planner.rollout(trace.view).visible[:len(fresh.visible) - 3],
+        assert trace.t0 == 3 * r and len(trace.vis) >= planner.config.rollout_steps
+    np.testing.assert_allclose(fresh.visible[r:], planner.rollout(trace.view).visible[:len(fresh.visible) - r],
                                atol=1e-9)
 
 

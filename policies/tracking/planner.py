@@ -69,7 +69,7 @@ from .expert import _swing_capped
 class PlannerConfig:
     """Settings of :class:`PlanningDemonstrator` (module docstring)."""
 
-    replan_every: int = 3  # control steps between plans
+    replan_every: int = 4  # control steps between plans
     horizon_s: tuple[float, ...] = (0.2, 0.5, 0.9, 1.4)  # look-ahead instants of a plan
     lookahead: float = 0.4  # s: the camera aims between the part now and this far along its plan
     preferred_standoff: float = 0.36
