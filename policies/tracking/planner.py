@@ -30,8 +30,8 @@ loses the part although clear, reachable views exist. This demonstrator plans in
   ``rollout_options`` others are rolled out best-first (``rollout_options_lost`` while every
   rollout loses the part), and the best rollout wins: its mean capped visible fraction, less the
   standoff penalty and ``w_blind`` per share of invalid frames; a rollout with the part out of the
-  image or more than ``max_blind_steps`` invalid frames in a row ranks after every one that keeps
-  it. The physics is deterministic, so the committed option's trace stays true while it is flown:
+  image or more than ``max_blind_steps`` invalid frames in a row (the env's current run of invalid
+  frames included) ranks after every one that keeps it. The physics is deterministic, so the committed option's trace stays true while it is flown:
   each plan extends it by ``replan_every`` steps instead of simulating it again.
 * **Execution.** Every step it orbits from where the camera *is* towards the committed view (backing
   off first when the part is closer than ``min_distance``) and aims between the part now and its
@@ -408,9 +408,10 @@ class PlanningDemonstrator:
         return Rollout(vis, fov, int((~ok).sum()), self._lost_at(vis, fov))
 
     def _lost_at(self, vis, fov) -> int:
-        """The first step at which a rollout loses the part (out of the image, or more than
-        ``max_blind_steps`` invalid frames in a row), ``-1`` if it keeps it."""
-        min_vis, run = self.env.config.min_visible_fraction, 0
+        """The first step at which a rollout from the env's current step loses the part (out of
+        the image, or more than ``max_blind_steps`` invalid frames in a row, counting the run of
+        invalid frames the env is already in), ``-1`` if it keeps it."""
+        min_vis, run = self.env.config.min_visible_fraction, self.env._invalid_run
         for j, (v, f) in enumerate(zip(vis, fov)):
             run = 0 if (f and v >= min_vis) else run + 1
             if not f or run > self.config.max_blind_steps:
