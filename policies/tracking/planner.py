@@ -39,10 +39,10 @@ loses the part although clear, reachable views exist. This demonstrator plans in
   translation and rotation (:meth:`PlanningDemonstrator.command`, which the rollouts run too); the
   env's IK executes the flange target within the joint velocity limits.
 
-Its cost per control step is a third of a coarse plan (65 options x 4 instants of ray casts) and
-of the rollouts (steady state: the committed trace extended by 3 steps, ~5 ms per simulated step:
-3 IK iterations, 50 physics steps and one visibility test): a median 19.8 ms on a 2-core AMD EPYC
-with two episodes at a time, 4.3x real time per process with the env's own step
+Its cost per control step is a quarter of a coarse plan (65 options x 4 instants of ray casts) and
+of the rollouts (steady state: the committed trace extended by ``replan_every`` steps, a few ms per
+simulated step: 3 IK iterations, 50 physics steps and one visibility test): a median 13.9 ms on a
+2-core AMD EPYC with two episodes at a time, 5.9x real time per trial with the env's own step
 (``benchmarks.tracking --methods planner`` reports it; ``docs/experiments/tracking.md``).
 """
 
