@@ -128,12 +128,12 @@ def test_the_committed_trace_is_extended_not_simulated_again(sweep_env):
     planner.reset(obs, info)
     for _ in range(2 * r + 1):  # plans at steps 0, r, 2r
         obs, *_ = sweep_env.step(planner.act(obs))
-    trace = planner._trace
+    trace = planner._traces.committed
     assert trace is not None and trace.t0 == 2 * r and trace.view == planner._view
     fresh = PlanningDemonstrator(sweep_env, reach_map=planner.map).rollout(planner._view)
     for _ in range(r):  # the next plan (step 3r) reuses the trace when it keeps its option
         obs, *_ = sweep_env.step(planner.act(obs))
-    if planner._view == trace.view and planner._trace is trace:
+    if planner._view == trace.view and planner._traces.committed is trace:
         assert trace.t0 == 3 * r and len(trace.vis) >= planner.config.rollout_steps
     np.testing.assert_allclose(fresh.visible[r:], planner.rollout(trace.view).visible[:len(fresh.visible) - r],
                                atol=1e-9)

@@ -139,6 +139,81 @@ class _Trace:
     lost: bool = False  # it lost the part at its last step and is not simulated on
 
 
+class _TracePool:
+    """The planner's simulated executions: the committed option's trace (kept and extended while it
+    is flown), the traces of the plan being made, and spare physics copies to simulate new ones on."""
+
+    def __init__(self, model: mujoco.MjModel):
+        self._model = model
+        self.committed: _Trace | None = None
+        self._plan: list[_Trace] | None = None  # None: no plan is being made
+        self._spare: list[mujoco.MjData] = []
+
+    def new_data(self) -> mujoco.MjData:
+        return self._spare.pop() if self._spare else mujoco.MjData(self._model)
+
+    def begin_plan(self) -> None:
+        self._plan = []
+
+    def add(self, tr: _Trace) -> None:
+        """A rollout's trace: kept for the plan being made; outside a plan its physics copy is
+        recycled (unless it is the committed trace)."""
+        if self._plan is not None:
+            self._plan.append(tr)
+        elif tr is not self.committed:
+            self._recycle(tr)
+
+    def finish_plan(self, view: tuple[int, int] | None) -> None:
+        """The plan chose ``view``: its trace (if it was rolled out) becomes the committed one, the
+        plan's other traces and the previous committed one are recycled."""
+        traces, self._plan = self._plan or [], None
+        keep = next((tr for tr in traces if tr.view == view), None)
+        for tr in traces + ([self.committed] if self.committed is not None else []):
+            if tr is not keep:
+                self._recycle(tr)
+        self.committed = keep
+
+    def abandon_plan(self) -> None:
+        """A plan failed: recycle its traces, keep the committed one."""
+        traces, self._plan = self._plan or [], None
+        for tr in traces:
+            if tr is not self.committed:
+                self._recycle(tr)
+
+    def forget(self) -> None:
+        """Drop the committed trace (a new episode, or another policy drove the camera)."""
+        if self.committed is not None:
+            self._recycle(self.committed)
+            self.committed = None
+
+    def _recycle(self, tr: _Trace) -> None:
+        if all(tr.data is not x for x in self._spare):
+            self._spare.append(tr.data)
+
+
+@dataclass
+class _BeatenOptions:
+    """Options whose rollout lost to a clean committed option, with the env step it happened: they
+    are not rolled out again for ``rollout_memory_steps`` while that option stays committed."""
+
+    committed: int = -1
+    at: dict[int, int] = field(default_factory=dict)
+
+    def against(self, committed: int) -> None:
+        """Forget what another committed option beat."""
+        if committed != self.committed:
+            self.at, self.committed = {}, committed
+
+    def recent(self, option: int, t: int, window: int) -> bool:
+        return t - self.at.get(option, -10**9) < window
+
+    def record(self, options, t: int) -> None:
+        self.at.update({int(c): t for c in options})
+
+    def clear(self) -> None:
+        self.at, self.committed = {}, -1
+
+
 @dataclass
 class Rollout:
     """An option's execution simulated with the env's own velocity-limited IK step."""
@@ -177,12 +252,8 @@ class PlanningDemonstrator:
         self.map = reach_map or CameraReachabilityMap.for_workcell(e.workcell, config.reach)
         m = e.model
         self._data = mujoco.MjData(m)  # the planner's scratch state; the env's stays untouched
-        self._trace: _Trace | None = None  # the committed option's simulated execution
-        self._traces: list[_Trace] = []  # this plan's rollouts
-        self._spare: list[mujoco.MjData] = []  # physics copies for rollouts
-        self._planning = False
-        self._beaten: dict[int, int] = {}  # option -> the env step its rollout lost to the committed one
-        self._beaten_by = -1
+        self._traces = _TracePool(m)  # the committed option's simulated execution, the plan's rollouts
+        self._beaten = _BeatenOptions()
         # rays against the cell and the arms' collision geoms (convex, a little larger than the
         # visual meshes: a conservative and several times cheaper occlusion test)
         # the rays test what the camera sees (the visual geoms, as the env's own test does; about half
@@ -292,16 +363,13 @@ class PlanningDemonstrator:
         rollouts: dict[int, Rollout] = {}
         if cfg.rollout_steps > 0:
             standoff_pen = -cfg.w_standoff * np.abs(cand_r - cfg.preferred_standoff)  # (travel: the rollout flies it)
-            self._planning, self._traces = True, []
+            self._traces.begin_plan()
             try:
                 best, switched = self._choose_by_rollout(raw_score, standoff_pen, valid, committed, view_of, rollouts)
-            finally:
-                self._planning = False
-            keep = next((tr for tr in self._traces if tr.view == view_of(best)), None)
-            for tr in self._traces + ([self._trace] if self._trace is not None else []):
-                if tr is not keep and all(tr.data is not x for x in self._spare):
-                    self._spare.append(tr.data)
-            self._trace, self._traces = keep, []
+            except BaseException:
+                self._traces.abandon_plan()
+                raise
+            self._traces.finish_plan(view_of(best))
         else:
             best = int(np.argmax(score))
             switched = best != committed
@@ -341,11 +409,10 @@ class PlanningDemonstrator:
         # end-point contact check are the coarse model the rollout replaces).
         rollouts[committed] = r = self.rollout(view_of(committed))
         clean = not r.lost and r.n_invalid == 0 and r.visible.mean() >= cfg.min_visible
-        if committed != self._beaten_by:
-            self._beaten, self._beaten_by = {}, committed
+        self._beaten.against(committed)
         t = self.env._t
         if clean:  # options whose rollout lost to this clean committed one lately are not rolled out again
-            order = [c for c in order if t - self._beaten.get(c, -10**9) >= cfg.rollout_memory_steps]
+            order = [c for c in order if not self._beaten.recent(c, t, cfg.rollout_memory_steps)]
             if not order or score[order[0]] <= score[committed] + cfg.hysteresis:
                 return committed, False
         tried = 0
@@ -364,7 +431,7 @@ class PlanningDemonstrator:
         if best != committed and nets[committed] >= nets[best] - cfg.hysteresis and not rollouts[committed].lost:
             best = committed
         if best == committed and clean:
-            self._beaten.update({c: t for c in rollouts if c != committed})
+            self._beaten.record([c for c in rollouts if c != committed], t)
         return best, best != committed
 
     def rollout(self, view: tuple[int, int] | None, steps: int | None = None) -> "Rollout":
@@ -384,22 +451,19 @@ class PlanningDemonstrator:
         per plan) instead of simulating it again, when the env's joints are where it predicted."""
         e, cfg = self.env, self.config
         n = cfg.rollout_steps if steps is None else int(steps)
-        tr = self._trace
+        tr = self._traces.committed
         if tr is not None and not tr.lost and tr.view == view and tr.t0 < e._t <= tr.t0 + len(tr.qpos) \
                 and np.allclose(tr.qpos[e._t - tr.t0 - 1], e.data.qpos, atol=1e-7):
             del tr.vis[: e._t - tr.t0], tr.fov[: e._t - tr.t0], tr.qpos[: e._t - tr.t0]
             tr.t0 = e._t
         else:
-            tr = _Trace(view, e._t, self._spare.pop() if self._spare else mujoco.MjData(e.model))
+            tr = _Trace(view, e._t, self._traces.new_data())
             mujoco.mj_copyData(tr.data, e.model, e.data)  # positions, velocities, servo states
             if not cfg.rollout_occluder:
                 tr.data.mocap_pos[e.ids.occluder_mocap] = [0.0, 0.0, -5.0]
             mujoco.mj_forward(e.model, tr.data)
         self._extend(tr, n)
-        if self._planning:
-            self._traces.append(tr)  # plan() keeps the chosen option's trace
-        elif tr is not self._trace:
-            self._spare.append(tr.data)
+        self._traces.add(tr)  # plan() keeps the chosen option's trace
         vis = np.zeros(n)
         fov = np.zeros(n, dtype=bool)
         m = min(n, len(tr.vis))  # a trace that lost the part is not simulated on: the rest counts as unseen
@@ -456,10 +520,8 @@ class PlanningDemonstrator:
         self._forget_rollouts()
 
     def _forget_rollouts(self) -> None:
-        if self._trace is not None:
-            self._spare.append(self._trace.data)
-            self._trace = None
-        self._beaten, self._beaten_by = {}, -1
+        self._traces.forget()
+        self._beaten.clear()
 
     def _from_camera(self) -> None:
         """The viewing direction and distance from where the camera is now."""
