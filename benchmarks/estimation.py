@@ -72,6 +72,7 @@ LABELS = {
     "activepose_random_exemplars": "ActivePose, VLM random exemplars",
     "activepose_stopH": "Alg. 1, stop needs p_amb < tau and H < 0.15",
     "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
+    "activepose_sum": "ours, the views' scores summed (not averaged)",
 }
 
 

@@ -31,6 +31,7 @@ from activepose_envs.perception.protocol import Observation, PoseEstimator
 from policies.assessors.polar_cnn import PolarCNNConfig
 
 from .agent import PAPER_SETTINGS, ActivePoseAgent, ActivePoseConfig, EpisodeTrace, NBVAgent, ViewRecord
+from .posterior import PosteriorConfig
 
 
 class FixedViewAgent(NBVAgent):
@@ -116,6 +117,7 @@ ACTIVEPOSE_VARIANTS: dict[str, Any] = {
     "activepose_posterior_stop": lambda c: ActivePoseConfig.paper(posterior_stop=True),
     "activepose_cone": lambda c: dataclasses.replace(c or ActivePoseConfig(), candidate_sampling="cone"),
     "activepose_stopH": lambda c: dataclasses.replace(c or ActivePoseConfig.paper(), stop_entropy=0.15),
+    "activepose_sum": lambda c: dataclasses.replace(c or ActivePoseConfig(), posterior=PosteriorConfig(combine="sum")),
 }
 
 
