@@ -70,7 +70,9 @@ def make_policy(method: str, env, job: dict | None = None):
     if method == "planner":
         from policies.tracking.planner import PlanningDemonstrator
 
-        return PlanningDemonstrator(env.unwrapped)
+        from policies.tracking.planner import PlannerConfig
+
+        return PlanningDemonstrator(env.unwrapped, PlannerConfig(anticipation=job.get("planner_anticipation", "plan")))
     if method in DIFFUSION_METHODS:
         import torch
 
@@ -244,6 +246,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--replan-every", type=int, default=DiffusionTrackerConfig.replan_every,
                     help="diffusion: control steps executed per call (0 = k_h, the paper's; default "
                          f"{DiffusionTrackerConfig.replan_every})")
+    ap.add_argument("--planner-anticipation", choices=["plan", "history"], default="plan",
+                    help="planner: read the manipulation arm's plan (default) or extrapolate its observed joints")
     from policies.tracking.expert import EXPERT_OPTION_DEFAULTS, add_expert_arguments, expert_config_from_args
 
     add_expert_arguments(ap)
@@ -301,7 +305,9 @@ def main(argv: list[str] | None = None) -> None:
         if m == "expert":
             return expert_tag, expert_opts
         if m == "planner":
-            return f"|v{PLANNER_TRIALS_VERSION}", {}
+            if args.planner_anticipation == "plan":
+                return f"|v{PLANNER_TRIALS_VERSION}", {}
+            return f"|v{PLANNER_TRIALS_VERSION}|{args.planner_anticipation}", {"planner_anticipation": args.planner_anticipation}
         if m not in DIFFUSION_METHODS:
             return "", {}
         cfg = tracker_cfgs[m]  # every departure from the paper's execution keys its own trials

@@ -239,3 +239,38 @@ def test_the_planner_is_inspectable_from_the_command_line_api():
     assert isinstance(policy, PlanningDemonstrator)
     assert run_episode(env, policy, seed=0).steps == 5
     env.close()
+
+
+def _actions_with_the_future_plan_replaced(env, config, steps, replace: bool):
+    """The planner's actions over ``steps``; with ``replace``, the manipulation arm's plan beyond the
+    next step holds still (its current joints) while the planner decides, then is restored for the
+    env's own step."""
+    planner = PlanningDemonstrator(env, config)
+    obs, info = env.reset(seed=SWEEP_SEED)
+    planner.reset(obs, info)
+    out = []
+    for _ in range(steps):
+        if replace:
+            real = env._q_manip.copy()
+            env._q_manip[env._t + 2:] = env._q_manip[env._t + 1]
+            a = planner.act(obs)
+            env._q_manip[:] = real
+        else:
+            a = planner.act(obs)
+        out.append(a)
+        obs, *_ = env.step(a)
+    return np.array(out)
+
+
+def test_history_anticipation_never_reads_the_manipulation_plan(sweep_env):
+    """``anticipation="history"`` predicts the arm from its observed joints: replacing its future
+    plan while the planner decides changes nothing (with the plan read, it changes the actions)."""
+    hist = PlannerConfig(anticipation="history")
+    a = _actions_with_the_future_plan_replaced(sweep_env, hist, 12, replace=False)
+    b = _actions_with_the_future_plan_replaced(sweep_env, hist, 12, replace=True)
+    np.testing.assert_array_equal(a, b)
+    c = _actions_with_the_future_plan_replaced(sweep_env, PlannerConfig(), 12, replace=False)
+    d = _actions_with_the_future_plan_replaced(sweep_env, PlannerConfig(), 12, replace=True)
+    assert np.abs(c - d).max() > 1e-6
+    with pytest.raises(ValueError, match="anticipation"):
+        PlannerConfig(anticipation="oracle")

@@ -460,17 +460,23 @@ class TrackingEnv(gym.Env):
         reward = 0.0 if pose_loss else 1.0
         return obs, reward, terminated, truncated, info
 
-    def advance(self, data: mujoco.MjData, q_sensing: NDArray, k: int, occluder: bool = True) -> None:
+    def advance(self, data: mujoco.MjData, q_sensing: NDArray, k: int, occluder: bool = True,
+                q_manip: tuple[NDArray, NDArray] | None = None) -> None:
         """One control step of physics on ``data`` (the env's own state, or a planner's copy of it,
         ``mujoco.mj_copyData``): the sensing arm's servos are streamed from where its joints are to
         ``q_sensing`` and the manipulation arm's from its planned joints at step ``k`` to ``k + 1``,
         over ``n_substeps`` physics steps, the occlusion board sweeping as it does and placed for step
         ``k + 1`` at the end (``occluder=False``: it stays where it is, e.g. parked by a look-ahead),
-        then ``mj_forward``."""
+        then ``mj_forward``. ``q_manip``: the manipulation arm's servo targets from / to instead of
+        its plan's (a planner that predicts the arm's motion rather than reading the plan)."""
         ids = self.ids
         q0_s = data.qpos[ids.sensing_qpos].copy()
         q1_s = np.asarray(q_sensing, dtype=float)
-        q0_m, q1_m = self._q_manip[min(k, len(self._q_manip) - 1)], self._q_manip[min(k + 1, len(self._q_manip) - 1)]
+        if q_manip is None:
+            q0_m, q1_m = (self._q_manip[min(k, len(self._q_manip) - 1)],
+                          self._q_manip[min(k + 1, len(self._q_manip) - 1)])
+        else:
+            q0_m, q1_m = (np.asarray(q, dtype=float) for q in q_manip)
         n = self.n_substeps
         # the servo set-points of every substep at once (the same arithmetic as one at a time)
         s = (np.arange(1, n + 1) / n)[:, None]

@@ -33,6 +33,11 @@ loses the part although clear, reachable views exist. This demonstrator plans in
   image or more than ``max_blind_steps`` invalid frames in a row (the env's current run of invalid
   frames included) ranks after every one that keeps it. The physics is deterministic, so the committed option's trace stays true while it is flown:
   each plan extends it by ``replan_every`` steps instead of simulating it again.
+* **Observable anticipation** (``anticipation="history"``, off by default): the look-ahead and
+  the rollouts move the manipulation arm on from its observed joints at their last velocity (within
+  the joint limits) instead of reading its plan, and the rollouts leave the occlusion board parked;
+  the rest is unchanged (the arm's current state, the physics and the ray casts stay privileged).
+  Its rollouts no longer match the execution, so every plan simulates them afresh.
 * **Execution.** Every step it orbits from where the camera *is* towards the committed view (backing
   off first when the part is closer than ``min_distance``) and aims between the part now and its
   planned position ``lookahead`` ahead (the expert's ``aim="swing"``), each step capped in
@@ -96,6 +101,9 @@ class PlannerConfig:
     max_blind_steps: int = 8  # a rollout with a longer run of invalid frames (or the part out of the image) loses it
     w_blind: float = 1.0  # score per share of the rollout's frames the tracker would find invalid
     rollout_occluder: bool = True  # rollouts sweep the occlusion board on its schedule (privileged, like the plan)
+    #: "plan": the look-ahead and the rollouts read the manipulation arm's plan (privileged);
+    #: "history": they extrapolate its observed joints at their last velocity (no plan, no board)
+    anticipation: str = "plan"
     reach: ReachabilityMapConfig = ReachabilityMapConfig()
 
     def __post_init__(self) -> None:
@@ -107,6 +115,8 @@ class PlannerConfig:
             raise ValueError("PlannerConfig.visible_cap must be in (0, 1] and min_visible in [0, 1]")
         if self.max_dir_step <= 0 or self.max_step <= 0 or self.joint_velocity <= 0:
             raise ValueError("PlannerConfig: max_dir_step, max_step and joint_velocity must be > 0")
+        if self.anticipation not in ("plan", "history"):
+            raise ValueError(f"PlannerConfig.anticipation must be 'plan' or 'history', got {self.anticipation!r}")
         if min(self.rollout_steps, self.rollout_options, self.rollout_options_lost, self.max_blind_steps) < 0:
             raise ValueError("PlannerConfig: rollout_steps, rollout_options(_lost) and max_blind_steps must be >= 0")
 
@@ -253,6 +263,11 @@ class PlanningDemonstrator:
         m = e.model
         self._data = mujoco.MjData(m)  # the planner's scratch state; the env's stays untouched
         self._traces = _TracePool(m)  # the committed option's simulated execution, the plan's rollouts
+        jnt = m.jnt_qposadr.tolist()
+        rng = m.jnt_range[[jnt.index(int(a)) for a in e.ids.manip_qpos[:7]]]
+        self._manip_lo, self._manip_hi = rng[:, 0].copy(), rng[:, 1].copy()
+        self._manip_velocity = np.zeros(7)  # rad per control step ("history" anticipation)
+        self._manip_last: NDArray | None = None
         self._beaten = _BeatenOptions()
         # rays against the cell and the arms' collision geoms (convex, a little larger than the
         # visual meshes: a conservative and several times cheaper occlusion test)
@@ -276,11 +291,21 @@ class PlanningDemonstrator:
 
     # ------------------------------------------------------------------ the plan (privileged)
     def _planned_state(self, k: int) -> tuple[NDArray, NDArray]:
-        """``(manipulation-arm joints, part position (world))`` at control step ``k`` of the plan
-        (the part where the hand at those joints holds it); leaves the scratch state there."""
-        e = self.env
-        q_m = e._q_manip[int(min(max(k, 0), len(e._q_manip) - 1))]
+        """``(manipulation-arm joints, part position (world))`` at control step ``k`` (the part
+        where the hand at those joints holds it); leaves the scratch state there."""
+        q_m = self._manip_at(k)
         return q_m, self._place(q_m)
+
+    def _manip_at(self, k: int) -> NDArray:
+        """The manipulation arm's joints at control step ``k``: its plan's (``anticipation="plan"``),
+        or its joints now moved on at their last observed velocity, within the joint limits
+        (``"history"``)."""
+        e = self.env
+        if self.config.anticipation == "plan":
+            return e._q_manip[int(min(max(k, 0), len(e._q_manip) - 1))]
+        q_now = e.data.qpos[e.ids.manip_qpos[:7]]
+        q = q_now + max(k - e._t, 0) * self._manip_velocity
+        return np.clip(q, self._manip_lo, self._manip_hi)
 
     def _place(self, q_manip: NDArray) -> NDArray:
         """The scratch state's manipulation arm at ``q_manip`` with the part in its hand; returns
@@ -459,7 +484,7 @@ class PlanningDemonstrator:
         else:
             tr = _Trace(view, e._t, self._traces.new_data())
             mujoco.mj_copyData(tr.data, e.model, e.data)  # positions, velocities, servo states
-            if not cfg.rollout_occluder:
+            if not cfg.rollout_occluder or cfg.anticipation != "plan":
                 tr.data.mocap_pos[e.ids.occluder_mocap] = [0.0, 0.0, -5.0]
             mujoco.mj_forward(e.model, tr.data)
         self._extend(tr, n)
@@ -489,7 +514,7 @@ class PlanningDemonstrator:
         hz = e.config.control_hz
         d = tr.data
         site = e.ids.wrist_site
-        board = cfg.rollout_occluder
+        board = cfg.rollout_occluder and cfg.anticipation == "plan"  # the board's schedule is the plan's
         self._sync()  # the scratch state for the plan's part positions (only its manipulation arm moves)
         T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
         while len(tr.vis) < n and not tr.lost:
@@ -500,7 +525,8 @@ class PlanningDemonstrator:
             T_target = self.command(T_wc, p_now, p_next, p_fut, tr.view)
             res = e.sensing_ik.step_towards(e.T_base_world @ T_target @ T_C_E, d.qpos, e.dt,
                                             e.config.sensing_max_velocity, e.config.ik_iterations)
-            e.advance(d, res.q, k, occluder=board)
+            e.advance(d, res.q, k, occluder=board,
+                      q_manip=None if cfg.anticipation == "plan" else (self._manip_at(k), self._manip_at(k + 1)))
             T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
             # the env's own visibility test (visual geoms): the rollout sees what its tracker will
             v = e.visibility.compute(d, T_wc, e.wrist_K_full)
@@ -512,6 +538,7 @@ class PlanningDemonstrator:
     # ------------------------------------------------------------------ policy API
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
         self._from_camera()
+        self._manip_velocity, self._manip_last = np.zeros(7), None
         self._view = None
         self._planned = False
         self._k = 0
@@ -544,6 +571,10 @@ class PlanningDemonstrator:
         e, cfg = self.env, self.config
         hz = e.config.control_hz
         self._from_camera()  # plan and orbit on from where the camera is, not from where it was sent
+        q_m = e.data.qpos[e.ids.manip_qpos[:7]].copy()
+        if self._manip_last is not None:
+            self._manip_velocity = q_m - self._manip_last
+        self._manip_last = q_m
         if self._k % cfg.replan_every == 0 or not self._planned:
             self.plan()
         self._k += 1
