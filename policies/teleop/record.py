@@ -2,6 +2,7 @@
 
     python -m policies.teleop.record --root data/activepose_tracking [--scenarios linear,circular,occlusion,random]
         [--episodes 10] [--object flange] [--seed 0] [--teleop planner|expert|keyboard] [--repo-id local/activepose_tracking]
+        [--planner-anticipation plan|history]
         [--state-only] [--max-steps N] [--repair] [--perturb-rot-deg 0] [--perturb-pos-mm 0] [--perturb-tau 0.8]
         [--dagger CHECKPOINT [--takeover-visible 0.5] [--takeover-distance-mm 60]
          [--takeover-off-axis-deg 15] [--takeover-hold 10]]
@@ -117,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-tries", type=int, default=40, help="per scenario, for the expert's failures")
     ap.add_argument("--teleop", choices=["planner", "expert", "keyboard"], default="planner",
                     help="who demonstrates: the planning demonstrator (default), the scripted expert, or you")
+    ap.add_argument("--planner-anticipation", choices=["plan", "history"], default="plan",
+                    help="planner: read the manipulation arm's plan (default) or extrapolate its observed joints")
     ap.add_argument("--state-only", action="store_true", help="no wrist video (poses and actions only)")
     ap.add_argument("--perturb-rot-deg", type=float, default=0.0,
                     help="DART: 1-sigma per axis of the executed aim offset (degrees; 0 = none)")
@@ -187,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     def demonstrator(env, seed: int):
         """The ``--teleop`` demonstrator for one episode."""
         if args.teleop == "planner":
-            from policies.tracking.planner import PlanningDemonstrator
+            from policies.tracking.planner import PlannerConfig, PlanningDemonstrator
 
-            return PlanningDemonstrator(env)
+            return PlanningDemonstrator(env, PlannerConfig(anticipation=args.planner_anticipation))
         return ScriptedExpert(env, expert_cfg, seed=seed)
 
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
