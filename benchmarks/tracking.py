@@ -68,9 +68,7 @@ def make_policy(method: str, env, job: dict | None = None):
 
         return ScriptedExpert(env, expert_config_from_args(job))
     if method == "planner":
-        from policies.tracking.planner import PlanningDemonstrator
-
-        from policies.tracking.planner import PlannerConfig
+        from policies.tracking.planner import PlannerConfig, PlanningDemonstrator
 
         return PlanningDemonstrator(env.unwrapped, PlannerConfig(anticipation=job.get("planner_anticipation", "plan")))
     if method in DIFFUSION_METHODS:

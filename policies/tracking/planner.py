@@ -263,9 +263,6 @@ class PlanningDemonstrator:
         m = e.model
         self._data = mujoco.MjData(m)  # the planner's scratch state; the env's stays untouched
         self._traces = _TracePool(m)  # the committed option's simulated execution, the plan's rollouts
-        jnt = m.jnt_qposadr.tolist()
-        rng = m.jnt_range[[jnt.index(int(a)) for a in e.ids.manip_qpos[:7]]]
-        self._manip_lo, self._manip_hi = rng[:, 0].copy(), rng[:, 1].copy()
         self._manip_velocity = np.zeros(7)  # rad per control step ("history" anticipation)
         self._manip_last: NDArray | None = None
         self._beaten = _BeatenOptions()
@@ -305,7 +302,13 @@ class PlanningDemonstrator:
             return e._q_manip[int(min(max(k, 0), len(e._q_manip) - 1))]
         q_now = e.data.qpos[e.ids.manip_qpos[:7]]
         q = q_now + max(k - e._t, 0) * self._manip_velocity
-        return np.clip(q, self._manip_lo, self._manip_hi)
+        return np.clip(q, e.manip_ik.joint_lower, e.manip_ik.joint_upper)
+
+    @property
+    def _board_in_rollouts(self) -> bool:
+        """Rollouts sweep the occlusion board on its schedule: a part of the plan, so only when the
+        plan is read (``anticipation="plan"``) and ``rollout_occluder`` is on."""
+        return self.config.rollout_occluder and self.config.anticipation == "plan"
 
     def _place(self, q_manip: NDArray) -> NDArray:
         """The scratch state's manipulation arm at ``q_manip`` with the part in its hand; returns
@@ -484,7 +487,7 @@ class PlanningDemonstrator:
         else:
             tr = _Trace(view, e._t, self._traces.new_data())
             mujoco.mj_copyData(tr.data, e.model, e.data)  # positions, velocities, servo states
-            if not cfg.rollout_occluder or cfg.anticipation != "plan":
+            if not self._board_in_rollouts:
                 tr.data.mocap_pos[e.ids.occluder_mocap] = [0.0, 0.0, -5.0]
             mujoco.mj_forward(e.model, tr.data)
         self._extend(tr, n)
@@ -514,7 +517,7 @@ class PlanningDemonstrator:
         hz = e.config.control_hz
         d = tr.data
         site = e.ids.wrist_site
-        board = cfg.rollout_occluder and cfg.anticipation == "plan"  # the board's schedule is the plan's
+        board = self._board_in_rollouts
         self._sync()  # the scratch state for the plan's part positions (only its manipulation arm moves)
         T_wc = make_pose(d.site_xmat[site].reshape(3, 3), d.site_xpos[site].copy())
         while len(tr.vis) < n and not tr.lost:
