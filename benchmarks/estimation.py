@@ -73,6 +73,7 @@ LABELS = {
     "activepose_stopH": "Alg. 1, stop needs p_amb < tau and H < 0.15",
     "activepose_cnn": "ActivePose, embedded assessor + polar CNN (stacked)",
     "activepose_sum": "ours, the views' scores summed (not averaged)",
+    "activepose_no_orbit": "ours without orbit evidence",
 }
 
 
@@ -208,8 +209,11 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: screens poses out of reach (``candidate_screening``). 10 (8 for the posterior-NBV ablation):
 #: when every candidate of a draw scores as unseen, G draws again and the agent stops rather than
 #: move where it predicts to see nothing (``redraw_unseen``; v9 keyed shaft high-entropy seed 0
-#: chose such a view and had six moves refused).
-METHOD_VERSIONS: dict[str, int] = {"activepose": 10, "activepose_posterior_nbv": 8, "activepose_cone": 10}
+#: chose such a view and had six moves refused). 11: the default agent's posterior weighs a part's
+#: symmetric twins by orbit evidence (``PosteriorConfig.orbit``) and its look-ahead asks which twins a
+#: candidate tells apart.
+METHOD_VERSIONS: dict[str, int] = {"activepose": 11, "activepose_posterior_nbv": 8, "activepose_cone": 11,
+                                   "activepose_no_orbit": 10}
 
 
 def version_of(method: str) -> int:

@@ -78,6 +78,7 @@ from activepose_envs.perception.protocol import Observation, PoseEstimator, Pose
 from activepose_envs.workcell import WorkcellConfig, compile_workcell
 
 from .imagination import ImaginationConfig, ImaginedView, RobotImagination
+from .orbit_evidence import orbit_symmetries
 from .posterior import PosePosterior, PosteriorConfig
 
 SELECTIONS = ("fusion", "random")
@@ -86,7 +87,8 @@ SELECTIONS = ("fusion", "random")
 #: The fields :meth:`ActivePoseConfig.paper` sets: every change of the default agent turned off.
 PAPER_SETTINGS: dict[str, Any] = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0,
                                       max_occluded=1.0, check_path=False, candidate_sampling="cone",
-                                      refine_before_stop=False, candidate_screening=False, redraw_unseen=0)
+                                      refine_before_stop=False, candidate_screening=False, redraw_unseen=0,
+                                      posterior=PosteriorConfig(orbit=False))
 
 
 @dataclass(frozen=True)
@@ -335,8 +337,11 @@ class NBVAgent:
         self._pending: list[int] = []  # remaining candidates, best first, for a refused move
         self._last_valid: NDArray | None = None
         diameter = float(np.linalg.norm(self.part.mesh.extents))
-        self.posterior = PosePosterior(self.estimator, diameter, config.posterior,
-                                       centre=self._centre[:3]) if config.uses_posterior else None
+        self.posterior = None
+        if config.uses_posterior:
+            symmetries = orbit_symmetries(self.part) if config.posterior.orbit else None
+            self.posterior = PosePosterior(self.estimator, diameter, config.posterior, centre=self._centre[:3],
+                                           symmetries=symmetries)
         self._lost_dirs: list[NDArray] = []  # base-frame directions (part -> camera) that lost the part
         self._visibility = None  # VisibilityModel in the agent's workcell (built on first use)
         self._vis_data = self.workcell.make_data()
@@ -501,6 +506,7 @@ class NBVAgent:
             t0 = time.perf_counter()
             if not cfg.memory:
                 self.posterior.reset()
+            self.posterior.attach_renderer(self.imagination(o.intrinsics))
             self.posterior.add_view(o, T_base_cam, hyp if hyp.valid else None)
             rec.timings_ms["posterior"] = (time.perf_counter() - t0) * 1e3
             rec.posterior = self.posterior.hypotheses_in(T_base_cam)

@@ -118,6 +118,7 @@ ACTIVEPOSE_VARIANTS: dict[str, Any] = {
     "activepose_cone": lambda c: dataclasses.replace(c or ActivePoseConfig(), candidate_sampling="cone"),
     "activepose_stopH": lambda c: dataclasses.replace(c or ActivePoseConfig.paper(), stop_entropy=0.15),
     "activepose_sum": lambda c: dataclasses.replace(c or ActivePoseConfig(), posterior=PosteriorConfig(combine="sum")),
+    "activepose_no_orbit": lambda c: dataclasses.replace(c or ActivePoseConfig(), posterior=PosteriorConfig(orbit=False)),
 }
 
 

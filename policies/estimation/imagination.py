@@ -125,12 +125,13 @@ class RobotImagination:
         crop = object_crop(frame.rgb, mask, CROP_SIZE)
         return ImaginedView(obs, crop, win, n, (time.perf_counter() - t0) * 1e3)
 
-    def depths(self, T_base_cam: NDArray, T_base_obj: NDArray) -> tuple[NDArray, NDArray] | None:
+    def depths(self, T_base_cam: NDArray, T_base_obj: NDArray, return_window: bool = False):
         """Noise-free depth images and masks ``(k, h, w)`` of the part at each of the poses
         ``T_base_obj`` ``(k, 4, 4)`` seen from ``T_base_cam``, all in one window (the union of the
         poses' crop squares), so pixel ``(u, v)`` is the same ray in every image: what the twin
-        rule compares (:func:`~activepose_envs.resolvability.separable_pairs`). ``None`` when no
-        pose projects into the image."""
+        rule compares (:func:`~activepose_envs.resolvability.separable_pairs`). With
+        ``return_window`` also the window ``(u0, v0, w, h)`` in the full image (to cut a real
+        view's depth to the same pixels). ``None`` when no pose projects into the image."""
         T_cam_base = invert(np.asarray(T_base_cam, dtype=float))
         T_cam_obj = T_cam_base @ np.asarray(T_base_obj, dtype=float)
         wins = [w for w in (self.window_for(T) for T in T_cam_obj) if w is not None]
@@ -146,6 +147,8 @@ class RobotImagination:
             frame, mask = self._scene.render(T, Kw, T_cam_table=T_cam_table, rgb=False)
             zs.append(frame.depth)
             ms.append(mask)
+        if return_window:
+            return np.stack(zs), np.stack(ms), (u0, v0, u1 - u0, v1 - v0)
         return np.stack(zs), np.stack(ms)
 
     def close(self) -> None:

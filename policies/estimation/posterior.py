@@ -57,8 +57,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activepose_envs.geometry import axis_angle_to_matrix, invert
-from activepose_envs.perception.hypotheses import cluster, softmax_weights
+from activepose_envs.perception.hypotheses import cluster, rotation_distance_deg, softmax_weights
 from activepose_envs.perception.protocol import Observation, PoseEstimator, PoseHypotheses, normalized_entropy
+
+from .orbit_evidence import OrbitEvidence, OrbitEvidenceConfig, orbit_log_evidence
+
+
+#: the orbit look-ahead judges a candidate under every hypothesis of at least this weight relative
+#: to the best (:meth:`PosePosterior._predict_orbit`)
+ORBIT_LOOKAHEAD_MIN_WEIGHT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,12 @@ class PosteriorConfig:
     refine_trans: float = 0.003
     refine_levels: int = 3
     refine_rounds: int = 2
+    #: orbit evidence (:mod:`~policies.estimation.orbit_evidence`): the best hypothesis's symmetric
+    #: twins join the posterior with its score plus the pixel evidence of every view for each of
+    #: them, and the look-ahead asks which twins a candidate tells apart; only for a part with a
+    #: finite set of symmetries (the agent passes them), ignored otherwise
+    orbit: bool = True
+    orbit_evidence: OrbitEvidenceConfig = field(default_factory=OrbitEvidenceConfig)
 
     def __post_init__(self) -> None:
         if self.combine not in ("mean", "sum"):
@@ -137,7 +150,7 @@ class PosePosterior:
     """
 
     def __init__(self, estimator: PoseEstimator, diameter: float, config: PosteriorConfig = PosteriorConfig(),
-                 centre: NDArray | None = None):
+                 centre: NDArray | None = None, symmetries: NDArray | None = None):
         if not hasattr(estimator, "score_poses"):
             raise TypeError(f"{type(estimator).__name__} has no score_poses(obs, poses); the posterior needs an "
                             "estimator that scores given poses (see activepose_envs.perception.protocol)")
@@ -150,6 +163,14 @@ class PosePosterior:
             raise ValueError(f"centre must be a finite 3-vector in the part's frame, got {centre!r}")
         self.centre = c
         self.config = config
+        S = np.zeros((0, 4, 4)) if symmetries is None else np.asarray(symmetries, dtype=float).reshape(-1, 4, 4)
+        if not np.all(np.isfinite(S)):
+            raise ValueError("symmetries must be finite (S, 4, 4) rigid motions in the part frame")
+        #: the part's symmetries for orbit evidence (``config.orbit``); empty: no orbit evidence
+        self.symmetries = S
+        #: renders the orbit members on the real views (a RobotImagination with their intrinsics;
+        #: set by the agent before it adds a view, :meth:`attach_renderer`)
+        self.renderer = None
         est_cfg = getattr(estimator, "config", None)
         self.temperature = float(config.temperature if config.temperature is not None
                                  else getattr(est_cfg, "temperature", 0.0032))
@@ -161,7 +182,19 @@ class PosePosterior:
         self.views: list[PosteriorView] = []
         self.poses = np.zeros((0, 4, 4))  # T_base_obj
         self.scores = np.zeros((0, 0))  # (hypotheses, views); NaN where a view gives no evidence
+        self.offsets = np.zeros(0)  # per hypothesis, added to the combined score (orbit evidence)
+        self.orbit: OrbitEvidence | None = None  # the last orbit evaluated (inspection)
         self.n_lost = 0  # views that gave no evidence
+
+    @property
+    def orbit_active(self) -> bool:
+        """Whether orbit evidence is used: ``config.orbit``, symmetries given and a renderer attached."""
+        return bool(self.config.orbit and len(self.symmetries) and self.renderer is not None)
+
+    def attach_renderer(self, renderer) -> None:
+        """The :class:`~policies.estimation.imagination.RobotImagination` orbit evidence renders
+        with (the real views' intrinsics)."""
+        self.renderer = renderer
 
     @property
     def valid(self) -> bool:
@@ -170,10 +203,14 @@ class PosePosterior:
     @property
     def total_scores(self) -> NDArray[np.float64]:
         """The combined per-view scores of each hypothesis (mean or sum, ``config.combine``;
-        views without evidence left out): the weights are ``softmax(total_scores / T)``."""
+        views without evidence left out), plus the orbit members' evidence: the weights are
+        ``softmax(total_scores / T)``."""
         if self.scores.size == 0:
             return np.zeros(len(self.poses))
-        return self._combine(self.scores)
+        return self._combine(self.scores) + self._offsets()
+
+    def _offsets(self) -> NDArray[np.float64]:
+        return self.offsets if len(self.offsets) == len(self.poses) else np.zeros(len(self.poses))
 
     def _combine(self, S: NDArray) -> NDArray[np.float64]:
         total = np.nansum(S, axis=1)
@@ -268,7 +305,35 @@ class PosePosterior:
         keep = cluster(poses, total, self.config.cluster_rot_deg, self.config.cluster_trans_frac * self.diameter,
                        self.config.max_hypotheses)
         self.poses, self.scores = poses[keep].copy(), S[keep].copy()
+        self.offsets = np.zeros(len(self.poses))
+        self._apply_orbit()
         return S
+
+    def _apply_orbit(self) -> None:
+        """Orbit evidence (:mod:`~policies.estimation.orbit_evidence`): the best-fitting hypothesis
+        is the anchor; its orbit members replace the hypotheses within the merge distance of any
+        of them, each scored as the anchor plus ``T`` x its log-evidence over every view; the
+        other hypotheses stay as they are, up to ``max_hypotheses`` in all (at least the orbit)."""
+        if not (self.orbit_active and self.valid and self.views):
+            return
+        raw = self._combine(self.scores)
+        if np.all(np.isnan(raw)):
+            return
+        a = int(np.nanargmax(raw))
+        ev = orbit_log_evidence(self.renderer, self.views, self.poses[a], self.symmetries, self.config.orbit_evidence)
+        self.orbit = ev
+        M = ev.members
+        ang = rotation_distance_deg(self.poses[:, :3, :3], M[:, :3, :3])
+        dist = np.linalg.norm(self.poses[:, None, :3, 3] - M[None, :, :3, 3], axis=-1)
+        near = ((ang < self.config.cluster_rot_deg) & (dist < self.config.cluster_trans_frac * self.diameter)).any(axis=1)
+        others = np.flatnonzero(~near)
+        others = others[np.argsort(-raw[others], kind="stable")][: max(0, self.config.max_hypotheses - len(M))]
+        SM = np.column_stack([self._score_on(v, M, polish=False) for v in self.views])
+        self.poses = np.concatenate([M, self.poses[others]])
+        self.scores = np.vstack([SM, self.scores[others]])
+        combined = self._combine(self.scores)
+        self.offsets = np.zeros(len(self.poses))
+        self.offsets[: len(M)] = raw[a] + self.temperature * ev.log_evidence - combined[: len(M)]
 
     def refine(self) -> int:
         """Score-guided local search of the ``refine_hypotheses`` heaviest hypotheses on every
@@ -323,7 +388,7 @@ class PosePosterior:
         """The weights the posterior would have with one more view scoring the hypotheses ``scores``."""
         s = np.asarray(scores, dtype=float)[:, None]
         S = np.hstack([self.scores, s]) if self.scores.size else s
-        return softmax_weights(self._combine(S), self.temperature)
+        return softmax_weights(self._combine(S) + self._offsets(), self.temperature)
 
     def predict(self, imagination, T_base_cam: NDArray, k: int = 3, min_ratio: float = 0.1,
                 truths: str = "posterior", model: str = "score") -> Prediction:
@@ -349,6 +414,8 @@ class PosePosterior:
             wt = np.full(len(idx), 1.0 / len(idx))
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         views = [imagination.imagine(T_base_cam, self.poses[i]) for i in idx]
+        if self.orbit_active:
+            return self._predict_orbit(imagination, T_base_cam, idx, wt, views, min_ratio, truths)
         if model == "twin":
             return self._predict_twin(imagination, T_base_cam, idx, wt, views)
         P = invert(T_base_cam) @ self.poses  # every hypothesis in the candidate camera
@@ -392,6 +459,41 @@ class PosePosterior:
                 w[idx[sep[n]]] = 0.0  # the hypotheses this view tells apart from truth a
                 H[n] = normalized_entropy(w / w.sum())
         return Prediction(float(np.dot(wt, H)), H, wt, vis, views)
+
+    def _predict_orbit(self, imagination, T_base_cam: NDArray, idx: NDArray, wt: NDArray, views: list,
+                       min_ratio: float, truths: str) -> Prediction:
+        """The look-ahead with orbit evidence: the evidence a view adds is the twin rule's (a view
+        tells two members apart when their noise-free depths differ on enough pixels), so under each
+        hypothesis that still carries weight (>= :data:`ORBIT_LOOKAHEAD_MIN_WEIGHT` x the best; all
+        of a tied orbit) taken as the truth, with its weight, the view rules out the hypotheses it
+        tells apart from it. ``entropies``, ``truth_weights`` and
+        ``views`` are those of the ``k`` heaviest (the imagined crops the assessor judges)."""
+        from activepose_envs.resolvability import separable_pairs
+
+        w_all = self.weights
+        # every hypothesis that still carries weight: a twin at 1 % of the best keeps the entropy up
+        # until some view tells it apart, so the candidates are judged on it too
+        cand = np.flatnonzero(w_all >= ORBIT_LOOKAHEAD_MIN_WEIGHT * w_all.max())
+        vis = np.array([v.visible for v in views], dtype=bool)
+        rendered = imagination.depths(T_base_cam, self.poses[cand])
+        H_idx = np.ones(len(idx))
+        if rendered is None or not vis.any():
+            return Prediction(1.0, H_idx, wt, vis, views)
+        Z, M = rendered
+        seen = M.sum(axis=(1, 2)) >= imagination.config.min_mask_pixels
+        sep = separable_pairs(Z, M)
+        H = np.ones(len(cand))
+        for n in range(len(cand)):
+            if not seen[n]:
+                continue
+            w = w_all.copy()
+            w[cand[sep[n]]] = 0.0
+            H[n] = normalized_entropy(w / w.sum())
+        wc = w_all[cand] / w_all[cand].sum() if truths == "posterior" else np.full(len(cand), 1.0 / len(cand))
+        pos = {int(c): n for n, c in enumerate(cand)}
+        for n, i in enumerate(idx):
+            H_idx[n] = H[pos[int(i)]] if int(i) in pos and vis[n] else 1.0
+        return Prediction(float(np.dot(wc, H)), H_idx, wt, vis, views)
 
 
 __all__ = ["PosePosterior", "PosteriorConfig", "PosteriorView", "Prediction"]
