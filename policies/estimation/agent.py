@@ -48,7 +48,11 @@ a hypothesis a few degrees off the truth that the estimator's grid and ICP left 
 one climbs to it, and the view is seen to be ambiguous; G screens poses out of the arm's reach
 before IK (``candidate_screening``, :data:`~activepose_envs.candidates.SCREENING`). And one
 more: a draw of G in which every candidate scores as unseen is drawn again, and the agent stops
-rather than move where it predicts to see nothing (``redraw_unseen``).
+rather than move where it predicts to see nothing (``redraw_unseen``). For a part with a finite
+set of symmetries (a flange, a bolt plate, a CAD file with mesh-found near-symmetries), the
+posterior weighs the best hypothesis's symmetric twins by the pixels where they differ on every
+real view, and the look-ahead asks which twins a candidate tells apart (``PosteriorConfig.orbit``,
+:mod:`~policies.estimation.orbit_evidence`; off in :meth:`ActivePoseConfig.paper`).
 
 A move after which the real view gives no valid estimate (the part left the image or is
 hidden) is a *lost move*: the posterior keeps what it had, the view's direction is barred for

@@ -15,7 +15,9 @@ views, no posterior look-ahead) unless given another config.
 ``make_agent`` names: ``activepose`` (the default agent: episode posterior, posterior NBV,
 posterior stop), ``activepose_paper`` (Alg. 1 exactly), the ablations ``activepose_memory``,
 ``activepose_posterior_nbv``, ``activepose_posterior_stop`` (Alg. 1 plus that one change),
-``activepose_stopH`` (Alg. 1 stopping only when also H < 0.15) and ``activepose_lam<x>``.
+``activepose_stopH`` (Alg. 1 stopping only when also H < 0.15), ``activepose_lam<x>``,
+``activepose_no_orbit`` (the default agent without orbit evidence) and ``activepose_sum`` (its
+views' scores summed).
 """
 
 from __future__ import annotations

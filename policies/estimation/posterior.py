@@ -31,6 +31,17 @@ saw the part's feature.  :class:`PosePosterior` keeps every view instead:
 A view without a valid estimate (the part out of view or hidden) adds no evidence: the
 posterior keeps what it had.
 
+**Orbit evidence** (``config.orbit``, given the part's finite symmetries and a renderer): the
+visibility-aware score cannot tell a part from its symmetric twin when the feature that breaks
+the symmetry is small (a notch, a 6 mm pocket: a few tenths of a percent of the mask against a
+sub-degree misalignment's few percent), and averaging over views does not change that. After
+every update the best-fitting hypothesis is taken as the anchor; its orbit (the anchor composed
+with each symmetry: every surface but the feature in the same place, the anchor's misalignment
+shared) replaces the hypotheses near any member, each member scored as the anchor plus ``T`` x
+its log-evidence, the pixels where the members differ counted on every real view that can tell
+them apart (:mod:`~policies.estimation.orbit_evidence`). The look-ahead then rules out, under
+every twin that still carries weight, the twins the candidate tells apart by the twin rule.
+
 :meth:`PosePosterior.refine` is a score-guided local search of the heaviest hypotheses on the
 combined score of every view: each is perturbed by +-``refine_rot_deg`` about its own axes and
 +-``refine_trans`` along the base axes, the best of the perturbations kept, at steps halved per
