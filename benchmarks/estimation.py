@@ -211,8 +211,9 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: move where it predicts to see nothing (``redraw_unseen``; v9 keyed shaft high-entropy seed 0
 #: chose such a view and had six moves refused). 11: the default agent's posterior weighs a part's
 #: symmetric twins by orbit evidence (``PosteriorConfig.orbit``) and its look-ahead asks which twins a
-#: candidate tells apart.
-METHOD_VERSIONS: dict[str, int] = {"activepose": 11, "activepose_posterior_nbv": 8, "activepose_cone": 11,
+#: candidate tells apart. 12: it stops when no candidate of any draw would tell a weighted twin
+#: apart (``stop_no_gain``).
+METHOD_VERSIONS: dict[str, int] = {"activepose": 12, "activepose_posterior_nbv": 8, "activepose_cone": 12,
                                    "activepose_no_orbit": 10}
 
 

@@ -280,3 +280,28 @@ def test_agent_never_moves_where_it_predicts_to_see_nothing(setup, redraws):
 def test_config_rejects_a_negative_redraw_count():
     with pytest.raises(ValueError, match="redraw_unseen"):
         ActivePoseConfig(redraw_unseen=-1)
+
+
+def test_agent_stops_when_no_candidate_would_tell_a_twin_apart(tmp_path, monkeypatch):
+    """A bolt plate lying on the face its fifth hole opens on (a configuration no view resolves):
+    with the orbit look-ahead no candidate of any draw separates two hypotheses that carry weight,
+    so the default agent stops at once, reported ambiguous and right up to symmetry, where the
+    agent without ``stop_no_gain`` spends its moves."""
+    monkeypatch.setenv("ACTIVEPOSE_CACHE_DIR", str(tmp_path))
+    part = make_part("bolt_plate")
+    est = RenderCompareEstimator(part)
+    assessor = EmbeddedAssessor.for_part(part, est, SMALL)
+    env = gym.make("ActivePose/Estimation-v0", object=part, placement="random", motion="planned")
+    try:
+        agent = ActivePoseAgent(part, assessor, est, ActivePoseConfig())
+        assert agent.posterior.symmetries.shape == (7, 4, 4)  # 4-fold with a flip
+        tr = agent.run(env, seed=11)
+        v = tr.views[-1]
+        assert v.decision == "stop:no_gain" and tr.moves == 0 and v.redraws == agent.config.redraw_unseen
+        H = agent.posterior.entropy
+        assert all(c.entropy >= H - agent.config.no_gain_margin for c in v.candidates if c.visible)
+        assert tr.info["reported_ambiguous"] and tr.info["pose_correct_up_to_symmetry"]
+        keep_going = ActivePoseAgent(part, assessor, est, ActivePoseConfig(stop_no_gain=False, L=1))
+        assert keep_going.run(env, seed=11).moves == 1
+    finally:
+        env.close()

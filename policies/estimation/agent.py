@@ -92,6 +92,7 @@ SELECTIONS = ("fusion", "random")
 PAPER_SETTINGS: dict[str, Any] = dict(memory=False, posterior_nbv=False, posterior_stop=False, lost_view_deg=0.0,
                                       max_occluded=1.0, check_path=False, candidate_sampling="cone",
                                       refine_before_stop=False, candidate_screening=False, redraw_unseen=0,
+                                      stop_no_gain=False,
                                       posterior=PosteriorConfig(orbit=False))
 
 
@@ -140,7 +141,11 @@ class ActivePoseConfig:
     no draw has a candidate that would show the part, the agent stops (``"stop:no_view"``,
     reported as ambiguous) instead of moving where it predicts it will see nothing. A move the
     env refuses is replaced only by a candidate that would show the part. 0 (:meth:`paper`):
-    Alg. 1's ``argmin S`` over the draw, unseen or not.
+    Alg. 1's ``argmin S`` over the draw, unseen or not. ``stop_no_gain`` (with the posterior's
+    orbit look-ahead, off in :meth:`paper`): a draw in which no candidate's expected posterior
+    entropy is below the current by ``no_gain_margin`` is drawn again in the same way, and when no
+    draw has one the agent stops (``"stop:no_gain"``, reported as ambiguous): the twin rule says no
+    view of those would tell apart any two hypotheses that still carry weight.
     """
 
     K: int = 48
@@ -168,6 +173,8 @@ class ActivePoseConfig:
     check_path: bool = True
     refine_before_stop: bool = True
     redraw_unseen: int = 2
+    stop_no_gain: bool = True
+    no_gain_margin: float = 0.02
     posterior: PosteriorConfig = field(default_factory=PosteriorConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     #: how G samples its M candidates when ``candidates`` is None: "hemisphere" (the whole reachable
@@ -240,7 +247,8 @@ class ViewRecord:
     entropy: float
     p_amb: float
     #: "stop:unambiguous", "stop:budget", "stop:no_candidates", "stop:no_view" (no candidate would
-    #: show the part, ``redraw_unseen``), "stop:no_estimate", "move"
+    #: show the part, ``redraw_unseen``), "stop:no_gain" (no candidate would tell a weighted twin
+    #: apart, ``stop_no_gain``), "stop:no_estimate", "move"
     decision: str
     hypotheses: PoseHypotheses | None = None
     candidates: list[CandidateScore] = field(default_factory=list)
@@ -544,9 +552,11 @@ class NBVAgent:
             return rec
         t1 = time.perf_counter()
         rec.candidates = self._score_draw(cset.candidates, rec, T_plan, o.intrinsics, obs)
-        while cfg.redraw_unseen and not any(c.visible for c in rec.candidates):
+        while cfg.redraw_unseen and not self._draw_usable(rec.candidates):
             if rec.redraws == cfg.redraw_unseen:
-                rec.decision = "stop:no_view"  # no draw has a view that would show the part
+                # no draw has a view that would show the part, or (orbit look-ahead) one that
+                # would tell any weighted twin apart
+                rec.decision = "stop:no_view" if not any(c.visible for c in rec.candidates) else "stop:no_gain"
                 return rec
             rec.redraws += 1
             cset = self.generator.generate(T_base_cam, (T_plan @ self._centre)[:3], self._agent_qpos(obs, T_plan),
@@ -560,6 +570,22 @@ class NBVAgent:
         # after a refusal the next-best candidate replaces the move (only one that would show the part)
         self._pending = [int(i) for i in order[1:] if not cfg.redraw_unseen or rec.candidates[i].visible]
         return rec
+
+    def _draw_usable(self, candidates: Sequence[CandidateScore]) -> bool:
+        """Is a draw of G worth moving to: some candidate would show the part and, with
+        ``stop_no_gain`` and the orbit look-ahead (a part with finite symmetries), some candidate
+        is predicted to tell a weighted twin apart (expected posterior entropy below the current
+        by more than ``no_gain_margin``)? The orbit look-ahead asks the twin rule on noise-free
+        renders: when no candidate separates any two hypotheses that carry weight, no move of
+        this draw can change the posterior."""
+        if not any(c.visible for c in candidates):
+            return False
+        post = self.posterior
+        if not (self.config.stop_no_gain and post is not None and post.orbit_active and post.valid
+                and self.config.posterior_nbv):
+            return True
+        H = post.entropy
+        return any(c.visible and c.entropy < H - self.config.no_gain_margin for c in candidates)
 
     def _score_draw(self, candidates: Sequence, rec: ViewRecord, T_plan: NDArray, intrinsics: CameraIntrinsics,
                     obs: dict) -> list[CandidateScore]:
