@@ -167,12 +167,16 @@ class RestResolvability:
         resolves: ``(D,)`` the view from that direction tells every near-symmetry apart.
         min_pixels: ``(D,)`` the fewest differing pixels over the near-symmetries there.
         n_symmetries: how many near-symmetries were tested (0: every view resolves).
+        separates: ``(D, S)`` which near-symmetries the view from each direction tells apart from
+            the pose, or ``None`` where only ``resolves`` was computed
+            (:func:`rest_separability` computes it).
     """
 
     directions: NDArray[np.float64]
     resolves: NDArray[np.bool_]
     min_pixels: NDArray[np.int64]
     n_symmetries: int
+    separates: NDArray[np.bool_] | None = None
 
     @property
     def any(self) -> bool:
@@ -200,6 +204,20 @@ def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: N
         if n < need:
             return False, worst
     return True, worst
+
+
+def view_separates(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: NDArray,
+                   intrinsics: CameraIntrinsics, config: ResolvabilityConfig = ResolvabilityConfig()
+                   ) -> NDArray[np.bool_]:
+    """Which near-symmetries one view tells apart from the pose (:func:`view_resolves` for each
+    of them, without stopping at the first it cannot): ``(S,)``."""
+    f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
+    need = _pixels_needed(m0, config)
+    out = np.zeros(len(symmetries), dtype=bool)
+    for k, Sk in enumerate(symmetries):
+        f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
+        out[k] = differing_pixels(f0.depth, m0, f1.depth, m1, config) >= need
+    return out
 
 
 def differing_pixels(z0: NDArray, m0: NDArray, z1: NDArray, m1: NDArray,
@@ -260,24 +278,42 @@ def rest_resolvability(part: Part, T_rest: NDArray, config: ResolvabilityConfig 
                          lambda: _compute_rest(part, T_rest, config, symmetries, intrinsics), _write_rest)
 
 
+def rest_separability(part: Part, T_rest: NDArray, config: ResolvabilityConfig = ResolvabilityConfig(),
+                      symmetries: NDArray | None = None, intrinsics: CameraIntrinsics = D435_COLOR_640x480
+                      ) -> RestResolvability:
+    """:func:`rest_resolvability` with ``separates`` filled in: for every direction, which
+    near-symmetries its view tells apart (what :func:`configuration_resolvable` needs with
+    ``jointly=True``); cached on disk beside it (every symmetry rendered at every direction: about
+    ``n_directions x S`` renders once per resting pose)."""
+    path = _cache_path(part, T_rest, config)
+    path = path.with_name(path.stem + "-separates-v1.npz")
+    return load_or_build(path, _read_rest,
+                         lambda: _compute_rest(part, T_rest, config, symmetries, intrinsics, every_symmetry=True),
+                         _write_rest)
+
+
 def _read_rest(path: pathlib.Path) -> RestResolvability:
     with np.load(path) as z:
-        return RestResolvability(z["directions"], z["resolves"].astype(bool), z["min_pixels"], int(z["n_symmetries"]))
+        sep = z["separates"].astype(bool) if "separates" in z.files else None
+        return RestResolvability(z["directions"], z["resolves"].astype(bool), z["min_pixels"], int(z["n_symmetries"]),
+                                 sep)
 
 
 def _write_rest(path: pathlib.Path, out: RestResolvability) -> None:
+    extra = {} if out.separates is None else {"separates": out.separates}
     write_npz(path, directions=out.directions, resolves=out.resolves, min_pixels=out.min_pixels,
-              n_symmetries=out.n_symmetries)
+              n_symmetries=out.n_symmetries, **extra)
 
 
 def _compute_rest(part: Part, T_rest: NDArray, config: ResolvabilityConfig, symmetries: NDArray | None,
-                  intrinsics: CameraIntrinsics) -> RestResolvability:
+                  intrinsics: CameraIntrinsics, every_symmetry: bool = False) -> RestResolvability:
     from .object_scene import ObjectScene, ObjectSceneConfig
 
     S = part_symmetries(part, config) if symmetries is None else np.asarray(symmetries, dtype=float)
     dirs = hemisphere_directions(config.n_directions, config.min_elevation_deg)
     resolves = np.ones(len(dirs), dtype=bool)
     min_px = np.full(len(dirs), np.iinfo(np.int64).max, dtype=np.int64)
+    separates = np.ones((len(dirs), len(S)), dtype=bool) if every_symmetry else None
     T_rest = np.asarray(T_rest, dtype=float)
     centre = T_rest[:3, :3] @ part.mesh.bounds.mean(axis=0) + T_rest[:3, 3]
     if len(S):
@@ -286,25 +322,55 @@ def _compute_rest(part: Part, T_rest: NDArray, config: ResolvabilityConfig, symm
         try:
             for k, d in enumerate(dirs):
                 T_cam_world = invert(look_at(centre + config.standoff * d, centre))
-                resolves[k], min_px[k] = view_resolves(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics, config)
+                if every_symmetry:
+                    separates[k] = view_separates(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics, config)
+                    resolves[k] = bool(separates[k].all())
+                else:
+                    resolves[k], min_px[k] = view_resolves(scene, T_cam_world @ T_rest, T_cam_world, S, intrinsics,
+                                                           config)
                 bar.update(1)
         finally:
             bar.close()
             scene.close()
-    return RestResolvability(dirs, resolves, min_px, len(S))
+    return RestResolvability(dirs, resolves, min_px, len(S), separates)
 
 
 def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_rest: NDArray, centre_obj: NDArray,
-                             standoffs: tuple[float, ...], reachable: Callable[[NDArray], bool]
-                             ) -> tuple[bool, int]:
+                             standoffs: tuple[float, ...], reachable: Callable[[NDArray], bool],
+                             jointly: bool = False) -> tuple[bool, int]:
     """Is a configuration resolvable: does ``reachable(T_world_cam)`` accept a view from one of
     ``rest``'s resolving directions, turned by the configuration's yaw (``T_world_obj`` against
     its resting pose ``T_rest``), at one of ``standoffs``? Returns ``(resolvable, reachability
-    checks made)``; stops at the first reachable view."""
-    if not rest.any:
-        return False, 0
+    checks made)``; stops at the first reachable view.
+
+    ``jointly``: resolvable by a *set* of views, each near-symmetry told apart by some reachable
+    view (not necessarily the same one: a flange whose notch no single view shows apart from
+    every twin may still have each twin ruled out by one view or another); needs ``rest.separates``
+    (:func:`rest_separability`)."""
     R_yaw = np.asarray(T_world_obj, dtype=float)[:3, :3] @ np.asarray(T_rest, dtype=float)[:3, :3].T
     c = np.asarray(T_world_obj, dtype=float)[:3, :3] @ centre_obj + np.asarray(T_world_obj, dtype=float)[:3, 3]
+    if jointly:
+        if rest.separates is None:
+            raise ValueError("jointly=True needs the per-symmetry separability (rest_separability), "
+                             "this RestResolvability has only 'resolves'")
+        if rest.n_symmetries == 0:
+            return True, 0
+        left = np.ones(rest.separates.shape[1], dtype=bool)
+        n = 0
+        # directions that tell most of the still-open twins apart first
+        for k in np.argsort(-rest.separates.sum(axis=1), kind="stable"):
+            if not (rest.separates[k] & left).any():
+                continue
+            for r in standoffs:
+                n += 1
+                if reachable(look_at(c + r * (R_yaw @ rest.directions[k]), c)):
+                    left &= ~rest.separates[k]
+                    break
+            if not left.any():
+                return True, n
+        return False, n
+    if not rest.any:
+        return False, 0
     n = 0
     for r in standoffs:
         for k in np.flatnonzero(rest.resolves):
@@ -315,4 +381,5 @@ def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_re
 
 
 __all__ = ["differing_pixels", "separable_pairs", "ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
-           "near_symmetries", "part_symmetries", "rest_resolvability", "some_view_resolves", "view_resolves"]
+           "near_symmetries", "part_symmetries", "rest_resolvability", "rest_separability", "some_view_resolves",
+           "view_resolves", "view_separates"]

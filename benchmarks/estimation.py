@@ -217,6 +217,16 @@ METHOD_VERSIONS: dict[str, int] = {"activepose": 12, "activepose_posterior_nbv":
                                    "activepose_no_orbit": 10}
 
 
+#: Bumped per placement when what the placement draws changes (every method's trials of it are
+#: rerun, the other placements' stand). hidden_feature 2: configurations no *set* of reachable
+#: views resolves (before: no single view; some of those are resolved by combining views).
+PLACEMENT_VERSIONS: dict[str, int] = {"hidden_feature": 2}
+
+
+def placement_version(placement: str) -> int:
+    return PLACEMENT_VERSIONS.get(placement, 1)
+
+
 def version_of(method: str) -> int:
     """The results version a trial of ``method`` must have to be current."""
     return METHOD_VERSIONS.get(method, RESULTS_VERSION)
@@ -226,6 +236,8 @@ def current_record(r: dict) -> dict | None:
     """``r`` with only its current method results (each of its method's version, or carried over
     from an earlier version by :data:`CARRIED`), or ``None`` when none is current."""
     v = r.get("version", 1)
+    if r.get("placement_version", 1) != placement_version(r["placement"]):
+        return None
     keep = {m: res for m, res in r["methods"].items()
             if res.get("version", v) == version_of(m) or m in CARRIED.get(v, ())}
     return {**r, "methods": keep} if keep else None
@@ -287,6 +299,8 @@ def run_trial(job: dict) -> dict:
     ctx["est"].clear()
     out = {"key": job["key"], "object": object_label(job["object"]), "placement": job["placement"],
            "seed": job["seed"], "assessor": job["assessor"], "version": RESULTS_VERSION, "methods": {}}
+    if placement_version(job["placement"]) != 1:
+        out["placement_version"] = placement_version(job["placement"])
     if _motion(job) != "straight":
         out["motion"] = job["motion"]
     try:
@@ -692,6 +706,7 @@ def main(argv: list[str] | None = None) -> None:
         j["methods"] = missing
         j["key"] = (f"{object_label(j['object'])}|{j['placement']}|{j['seed']}|{j['assessor']}|{','.join(missing)}"
                     f"|v{max([RESULTS_VERSION] + [version_of(m) for m in missing])}"
+                    + (f"|p{placement_version(j['placement'])}" if placement_version(j["placement"]) != 1 else "")
                     + (f"|{args.motion}" if args.motion != "straight" else ""))
     jobs = [j for j in jobs if j["methods"]]
     args.out.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,13 @@ from activepose_envs.geometry import axis_angle_to_matrix, make_pose
 from activepose_envs.objects import make_part
 from activepose_envs.objects import StablePoses
 from activepose_envs.placement import available_placements, make_placement
-from activepose_envs.resolvability import near_symmetries, part_symmetries, rest_resolvability
+from activepose_envs.resolvability import (
+    RestResolvability,
+    configuration_resolvable,
+    near_symmetries,
+    part_symmetries,
+    rest_resolvability,
+)
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +80,8 @@ def test_placements_produce_what_they_claim(cache):
             _, info = hidden.reset(seed=seed)
             s = hidden.unwrapped._placement_sample
             assert info["resolvable"] is False
+            # not even a set of views resolves it: some twin no reachable view tells apart
+            assert not hidden.unwrapped.configuration_resolvable(s.T_world_obj, s.rest_index, jointly=True)
             T = hidden.unwrapped.stable_poses.transforms[s.rest_index]
             assert T[2, 2] < -0.9  # the bolt plate lies on the face its fifth hole opens on
         # hidden_feature judges "right up to the symmetry and reported ambiguous"
@@ -104,3 +112,23 @@ def test_hidden_feature_of_a_part_without_near_symmetries_says_so(cache, tmp_pat
         env.reset(seed=0)
     env.close()
     assert len(part_symmetries(env.unwrapped.part)) == 0
+
+
+def test_a_set_of_views_can_resolve_what_no_single_view_does():
+    # three directions, two twins: the first view tells twin 0 apart, the second twin 1, the third
+    # neither; no single view resolves the pose, the first two together do
+    dirs = np.array([[1.0, 0, 1], [0, 1.0, 1], [-1.0, 0, 1]]) / np.sqrt(2)
+    sep = np.array([[True, False], [False, True], [False, False]])
+    rest = RestResolvability(dirs, sep.all(axis=1), np.zeros(3, dtype=np.int64), 2, sep)
+    I = np.eye(4)
+
+    def reach(allowed):
+        return lambda T_world_cam: any(np.allclose(T_world_cam[:3, 3], 0.3 * dirs[k]) for k in allowed)
+
+    args = (rest, I, I, np.zeros(3), (0.3,))
+    assert configuration_resolvable(*args, reach([0, 1, 2]))[0] is False  # no single view resolves
+    assert configuration_resolvable(*args, reach([0, 1, 2]), jointly=True)[0] is True
+    assert configuration_resolvable(*args, reach([0, 2]), jointly=True)[0] is False  # twin 1 never told apart
+    with pytest.raises(ValueError, match="rest_separability"):
+        configuration_resolvable(RestResolvability(dirs, sep.all(axis=1), np.zeros(3, dtype=np.int64), 2), I, I,
+                                 np.zeros(3), (0.3,), reach([0]), jointly=True)

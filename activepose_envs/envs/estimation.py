@@ -37,13 +37,14 @@ truncates an agent that keeps requesting infeasible moves.
 
 Reward: 1.0 at termination if the estimate is within 5 mm and 5 deg of the truth, else 0,
 minus ``move_cost`` per executed move. ``info["is_success"]`` carries the same judgement,
-except under ``placement="hidden_feature"`` (a configuration no reachable view resolves):
+except under ``placement="hidden_feature"`` (a configuration no set of reachable views resolves):
 there success is an estimate right *up to the part's symmetry* (its twin's symmetries, or the
 near-symmetries of a CAD file without a twin) that the agent reported ``ambiguous``; an
 estimate it did not report ambiguous and that is wrong counts in ``info["confident_wrong"]``.
 ``info["resolvable"]`` says whether some reachable view resolves the configuration
 (:mod:`activepose_envs.resolvability`; judged by the ``high_entropy`` and ``hidden_feature``
-placements, and for any placement with ``report_resolvable=True``; else ``None``).
+placements, and for any placement with ``report_resolvable=True``; else ``None``; under
+``hidden_feature`` it is ``False``: not even a set of views resolves it).
 ``info["privileged"]`` holds the true object pose: it is for evaluation only, an agent that
 reads it is cheating.
 """
@@ -163,6 +164,7 @@ class EstimationEnv(gym.Env):
         self._estimator = None
         self._placement_sample = None
         self._rest_resolvability: dict[int, Any] = {}
+        self._rest_separability: dict[int, Any] = {}
         self._resolvable: bool | None = None
 
         H, W = self.height, self.width
@@ -267,14 +269,22 @@ class EstimationEnv(gym.Env):
                 self.part, self.stable_poses.transforms[rest_index])
         return self._rest_resolvability[rest_index]
 
-    def configuration_resolvable(self, T_world_obj: NDArray, rest_index: int) -> bool:
+    def configuration_resolvable(self, T_world_obj: NDArray, rest_index: int, jointly: bool = False) -> bool:
         """Does the sensing arm reach a view that resolves the part resting at ``T_world_obj`` in
-        stable pose ``rest_index`` (IK from the home configuration, the part in place)?"""
-        from ..resolvability import ResolvabilityConfig, configuration_resolvable
+        stable pose ``rest_index`` (IK from the home configuration, the part in place)? With
+        ``jointly``: views that together tell every near-symmetry apart, each by one of them
+        (:func:`activepose_envs.resolvability.configuration_resolvable`)."""
+        from ..resolvability import ResolvabilityConfig, configuration_resolvable, rest_separability
 
-        rest = self.rest_resolvability(rest_index)
-        if not rest.any:
-            return False
+        if jointly:
+            if rest_index not in self._rest_separability:
+                self._rest_separability[rest_index] = rest_separability(
+                    self.part, self.stable_poses.transforms[rest_index])
+            rest = self._rest_separability[rest_index]
+        else:
+            rest = self.rest_resolvability(rest_index)
+            if not rest.any:
+                return False
         q = self._q_home.copy()
         self._set_object_qpos(q, np.asarray(T_world_obj, dtype=float))
 
@@ -283,7 +293,7 @@ class EstimationEnv(gym.Env):
 
         ok, _ = configuration_resolvable(rest, T_world_obj, self.stable_poses.transforms[rest_index],
                                          self.part.mesh.bounds.mean(axis=0), ResolvabilityConfig().reach_standoffs,
-                                         reachable)
+                                         reachable, jointly=jointly)
         return ok
 
     def _set_object_qpos(self, q: NDArray, T_world_obj: NDArray, lift: float = 0.0) -> None:

@@ -18,8 +18,11 @@ Both placements say what they are (:mod:`activepose_envs.resolvability`):
   Resting poses without any resolving direction (a bolt plate on its feature face) are left
   out, and a drawn position/yaw is kept only when the sensing arm reaches a resolving view.
 * ``hidden_feature`` (:class:`HiddenFeaturePlacement`): an ambiguous first view of a
-  configuration *no* reachable view resolves; an agent can only end right up to the part's
-  symmetry, and should say that it is ambiguous. A part every configuration of which is
+  configuration that *no set* of reachable views resolves (some twin is told apart from the
+  pose by no reachable view: ``jointly`` in
+  :func:`~activepose_envs.resolvability.configuration_resolvable`); an agent can only end right
+  up to the part's symmetry, and should say that it is ambiguous. Configurations that only a set
+  of views resolves (each ruling out some twins) are drawn by neither placement. A part every configuration of which is
   resolvable (no near-symmetry, e.g. an L-bracket) raises an error naming it.
 
 ``require=None`` is the unfiltered placement (PegInHole-v0's ``lying_high_entropy``).
@@ -115,7 +118,8 @@ class HighEntropyPlacement:
             T[:3, 3] += [rng.uniform(x0, x1), rng.uniform(y0, y1), 0.0]
             if self.require is None:
                 break
-            resolvable = env.configuration_resolvable(T, rests[int(i)])
+            # hidden_feature: not even a set of views (each ruling out some twins) may resolve it
+            resolvable = env.configuration_resolvable(T, rests[int(i)], jointly=self.require == "hidden")
             if resolvable == (self.require == "resolvable"):
                 break
         else:  # no position/yaw of this viewpoint fits: the env draws again (another viewpoint)
