@@ -52,7 +52,8 @@ from .parts import DEFAULT_OBJECTS, object_label, resolve_objects
 BASE_METHODS = ["fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv", "activepose_paper", "activepose"]
 TABLE_I_EXTRA = ["activepose_stopH"]  # a variant of the paper's agent, shown in Table I too
 #: Table III: the default agent's changes, one at a time on top of the paper's Alg. 1
-CHANGE_ABLATIONS = ["activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop", "activepose_cone"]
+CHANGE_ABLATIONS = ["activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop", "activepose_cone",
+                    "activepose_no_orbit"]
 ABLATIONS_EMBEDDED = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_ex_canonical", "activepose_ex_random",
                       "activepose_stopH", "activepose_cnn"]
 ABLATIONS_VLM = CHANGE_ABLATIONS + ["activepose_lam0.3", "activepose_lam0.9", "activepose_text_only", "activepose_random_exemplars",
@@ -212,8 +213,8 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: chose such a view and had six moves refused). 11: the default agent's posterior weighs a part's
 #: symmetric twins by orbit evidence (``PosteriorConfig.orbit``) and its look-ahead asks which twins a
 #: candidate tells apart. 12: it stops when no candidate of any draw would tell a weighted twin
-#: apart (``stop_no_gain``).
-METHOD_VERSIONS: dict[str, int] = {"activepose": 12, "activepose_posterior_nbv": 8, "activepose_cone": 12,
+#: apart (``stop_no_gain``). 13: such a stop on a sure posterior is reported as resolved.
+METHOD_VERSIONS: dict[str, int] = {"activepose": 13, "activepose_posterior_nbv": 8, "activepose_cone": 13,
                                    "activepose_no_orbit": 10}
 
 

@@ -145,7 +145,9 @@ class ActivePoseConfig:
     orbit look-ahead, off in :meth:`paper`): a draw in which no candidate's expected posterior
     entropy is below the current by ``no_gain_margin`` is drawn again in the same way, and when no
     draw has one the agent stops (``"stop:no_gain"``, reported as ambiguous): the twin rule says no
-    view of those would tell apart any two hypotheses that still carry weight.
+    view of those would tell apart any two hypotheses that still carry weight. (When the posterior
+    is already below ``stop_confident_entropy`` there is nothing left to gain for the opposite
+    reason: that stop is reported as resolved.)
     """
 
     K: int = 48
@@ -469,6 +471,11 @@ class NBVAgent:
         self.trace.ambiguous = last is None or last.decision != "stop:unambiguous"
         if last is not None and last.decision == "stop:fixed_view":  # no assessor: the estimate's own entropy
             self.trace.ambiguous = not last.entropy < self.config.stop_posterior_entropy
+        if last is not None and last.decision == "stop:no_gain":
+            # nothing left to gain because the posterior is already sure (its orbit evidence
+            # decided on this very view): reported as resolved, not ambiguous
+            h = self.config.stop_confident_entropy
+            self.trace.ambiguous = not (h is not None and last.entropy < h)
         if self.trace.ambiguous and self.posterior is not None and self.posterior.valid:
             idx, w = self.posterior.top(self.config.posterior.max_hypotheses, self.config.min_hypothesis_weight)
             self.trace.remaining = [(self.posterior.poses[i].copy(), float(wi)) for i, wi in zip(idx, w)]
