@@ -213,8 +213,9 @@ CARRIED: dict[int, tuple[str, ...]] = {}
 #: chose such a view and had six moves refused). 11: the default agent's posterior weighs a part's
 #: symmetric twins by orbit evidence (``PosteriorConfig.orbit``) and its look-ahead asks which twins a
 #: candidate tells apart. 12: it stops when no candidate of any draw would tell a weighted twin
-#: apart (``stop_no_gain``). 13: such a stop on a sure posterior is reported as resolved.
-METHOD_VERSIONS: dict[str, int] = {"activepose": 13, "activepose_posterior_nbv": 8, "activepose_cone": 13,
+#: apart (``stop_no_gain``). 13: such a stop on a sure posterior is reported as resolved. 14: and it
+#: does not stop while a candidate it cannot reach from here (path blocked) would tell one apart.
+METHOD_VERSIONS: dict[str, int] = {"activepose": 14, "activepose_posterior_nbv": 8, "activepose_cone": 14,
                                    "activepose_no_orbit": 10}
 
 

@@ -582,7 +582,8 @@ class NBVAgent:
         """Is a draw of G worth moving to: some candidate would show the part and, with
         ``stop_no_gain`` and the orbit look-ahead (a part with finite symmetries), some candidate
         is predicted to tell a weighted twin apart (expected posterior entropy below the current
-        by more than ``no_gain_margin``)? The orbit look-ahead asks the twin rule on noise-free
+        by more than ``no_gain_margin``), counting candidates whose joint path from here is
+        blocked (another move may open the way to them)? The orbit look-ahead asks the twin rule on noise-free
         renders: when no candidate separates any two hypotheses that carry weight, no move of
         this draw can change the posterior."""
         if not any(c.visible for c in candidates):
@@ -592,7 +593,19 @@ class NBVAgent:
                 and self.config.posterior_nbv):
             return True
         H = post.entropy
-        return any(c.visible and c.entropy < H - self.config.no_gain_margin for c in candidates)
+        margin = self.config.no_gain_margin
+        if any(c.visible and c.entropy < H - margin for c in candidates):
+            return True
+        # a view the arm cannot reach from here (its joint path blocked) may be reachable after a
+        # move: while one of those would tell a twin apart, moving on is worth it
+        cfg = self.config
+        for c in candidates:
+            if c.unseen == "path blocked" and self._imagination is not None:
+                pr = post.predict(self._imagination, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight,
+                                  cfg.nbv_truths, cfg.nbv_model)
+                if pr.visible.all() and pr.entropy < H - margin:
+                    return True
+        return False
 
     def _score_draw(self, candidates: Sequence, rec: ViewRecord, T_plan: NDArray, intrinsics: CameraIntrinsics,
                     obs: dict) -> list[CandidateScore]:
