@@ -124,12 +124,18 @@ def test_a_view_that_shows_the_feature_turns_a_wrong_twin_into_the_truth(flange)
     assert not _right(plain.best, T_true) and plain.entropy == 0.0
 
 
-def test_a_view_that_hides_the_feature_leaves_the_twins_that_hide_it_tied(flange):
+def _blind_posterior(flange):
+    """The posterior after the view that hides the notch, with what the tests need beside it."""
     part, est, S, view, imagination = flange
     v, T_base_cam, T_true = view(*BLIND)
     im = imagination(v.obs.intrinsics)
     post = _posterior(part, est, S, im)
     post.add_view(v.obs, T_base_cam, est.estimate(v.obs))
+    return post, im, v, T_base_cam, T_true
+
+
+def test_a_view_that_hides_the_feature_leaves_the_twins_that_hide_it_tied(flange):
+    post, im, v, T_base_cam, T_true = _blind_posterior(flange)
     ev = post.orbit
     # twins that would show their notch where the view sees plain surface are ruled out; those
     # that hide it as the truth does stay tied, the truth among them
@@ -144,11 +150,8 @@ def test_a_view_that_hides_the_feature_leaves_the_twins_that_hide_it_tied(flange
 
 
 def test_orbit_lookahead_ranks_views_by_what_they_will_tell_apart(flange):
-    part, est, S, view, imagination = flange
-    v, T_base_cam, T_true = view(*BLIND)
-    im = imagination(v.obs.intrinsics)
-    post = _posterior(part, est, S, im)
-    post.add_view(v.obs, T_base_cam, est.estimate(v.obs))
+    est, view = flange[1], flange[3]
+    post, im, v, T_base_cam, T_true = _blind_posterior(flange)
     H_blind = post.entropy
     # the view the posterior already has tells nothing new
     assert post.predict(im, T_base_cam).entropy > 0.9 * H_blind
