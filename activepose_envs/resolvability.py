@@ -355,20 +355,31 @@ def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_re
                              "this RestResolvability has only 'resolves'")
         if rest.n_symmetries == 0:
             return True, 0
-        left = np.ones(rest.separates.shape[1], dtype=bool)
+        if not rest.separates.any(axis=0).all():
+            return False, 0  # a twin no direction tells apart, reachable or not
         n = 0
-        # directions that tell most of the still-open twins apart first
-        for k in np.argsort(-rest.separates.sum(axis=1), kind="stable"):
-            if not (rest.separates[k] & left).any():
+        known: dict[int, bool] = {}
+
+        def seen_from(k: int) -> bool:
+            nonlocal n
+            if k not in known:
+                known[k] = False
+                for r in standoffs:
+                    n += 1
+                    if reachable(look_at(c + r * (R_yaw @ rest.directions[k]), c)):
+                        known[k] = True
+                        break
+            return known[k]
+
+        # the twin the fewest directions tell apart first (a hidden configuration fails there
+        # early); each direction's reachability is checked at most once
+        for s in np.argsort(rest.separates.sum(axis=0), kind="stable"):
+            dirs = np.flatnonzero(rest.separates[:, s])
+            if any(known.get(int(k), False) for k in dirs):
                 continue
-            for r in standoffs:
-                n += 1
-                if reachable(look_at(c + r * (R_yaw @ rest.directions[k]), c)):
-                    left &= ~rest.separates[k]
-                    break
-            if not left.any():
-                return True, n
-        return False, n
+            if not any(seen_from(int(k)) for k in dirs if int(k) not in known):
+                return False, n
+        return True, n
     if not rest.any:
         return False, 0
     n = 0
