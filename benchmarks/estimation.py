@@ -591,10 +591,11 @@ def write_results(records: list[dict], placements: list[str], objects: list[str]
         + ("" if motion == DEFAULT_MOTION else f"; the env's default, `{DEFAULT_MOTION}`, is tabulated in "
            f"{results_stem(DEFAULT_MOTION)}.md"),
         "- placements: high_entropy = an ambiguous first view of a configuration some reachable view resolves; "
-        "hidden_feature = one no reachable view resolves (success: right up to the part's symmetry *and* "
-        "reported ambiguous); random = any stable pose (SR resolvable: on the trials some reachable view "
-        "resolves). Resolvable: activepose_envs.resolvability (twin rule against every near-symmetry, 64 "
-        "hemisphere views, IK).",
+        "hidden_feature = one no *set* of reachable views resolves, some twin told apart by none of them "
+        "(success: right up to the part's symmetry *and* reported ambiguous); random = any stable pose (SR "
+        "resolvable: on the trials some reachable view resolves). Resolvable: activepose_envs.resolvability "
+        "(twin rule against every near-symmetry, 128 hemisphere directions at 0.3 m, reached by IK at "
+        "0.3-0.5 m; a view between those directions can tell apart what none of them does).",
         f"- objects: {', '.join(objs)} (unseen CAD parts are not in the library: "
         f"{', '.join(o for o, l in zip(objects, objs) if o != l) or 'none'})", "",
         "SR (%) = final pose within 5 mm and 5 deg of the truth (plain pose error; hidden_feature: see above). "
