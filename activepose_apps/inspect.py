@@ -66,7 +66,8 @@ from numpy.typing import NDArray
 #: ``ActivePose/Estimation-v0`` agents (``make_agent`` names; also ``activepose_lam<x>``).
 ESTIMATION_AGENTS = ("activepose", "activepose_paper", "fixed_view", "random_nbv", "entropy_nbv", "assessor_nbv",
                      "activepose_memory", "activepose_posterior_nbv", "activepose_posterior_stop", "activepose_stopH",
-                     "activepose_cnn", "activepose_ex_canonical", "activepose_ex_random", "activepose_cone", "activepose_sum")
+                     "activepose_cnn", "activepose_ex_canonical", "activepose_ex_random", "activepose_cone", "activepose_sum",
+                     "activepose_no_orbit")
 ESTIMATION_POLICIES = ("candidates",) + ESTIMATION_AGENTS
 TRACKING_POLICIES = ("pose_servo", "world_camera", "expert", "planner", "diffusion")
 #: ``ActivePose/PegInHole-v0`` methods (:data:`policies.assembly.methods.METHODS`).

@@ -238,7 +238,7 @@ def current_record(r: dict) -> dict | None:
     """``r`` with only its current method results (each of its method's version, or carried over
     from an earlier version by :data:`CARRIED`), or ``None`` when none is current."""
     v = r.get("version", 1)
-    if r.get("placement_version", 1) != placement_version(r["placement"]):
+    if r.get("placement_version", 1) != placement_version(r.get("placement", "")):
         return None
     keep = {m: res for m, res in r["methods"].items()
             if res.get("version", v) == version_of(m) or m in CARRIED.get(v, ())}

@@ -71,6 +71,13 @@ def test_results_of_an_earlier_version_stand_only_for_the_methods_it_carries(mon
     assert set(current_record(mixed)["methods"]) == {"fixed_view"}
     fresh = {"version": RESULTS_VERSION, "methods": {"activepose": {"version": est_version_of("activepose")}}}
     assert current_record(fresh) == fresh
+    # a placement whose draws changed reruns every method's trials of it; the other placements stand
+    from benchmarks.estimation import PLACEMENT_VERSIONS
+
+    assert PLACEMENT_VERSIONS["hidden_feature"] == 2
+    assert current_record({**now, "placement": "hidden_feature"}) is None
+    assert current_record({**now, "placement": "hidden_feature", "placement_version": 2}) is not None
+    assert current_record({**now, "placement": "high_entropy"}) == {**now, "placement": "high_entropy"}
     # Table V: version 18 (the camera's sampled route, the redraw of an all-unseen G) reruns every
     # method: none carries an earlier version's trials; a carried method keeps the version it names
     from benchmarks import assembly
