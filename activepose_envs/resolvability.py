@@ -187,19 +187,25 @@ class RestResolvability:
         return float(self.resolves.mean()) if len(self.resolves) else 0.0
 
 
+def _symmetry_counts(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: NDArray,
+                     intrinsics: CameraIntrinsics, config: ResolvabilityConfig):
+    """The twin rule at one view, one near-symmetry at a time: yields ``(differing pixels,
+    pixels needed)`` for each of ``symmetries`` (the pose itself rendered once)."""
+    f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
+    need = pixels_needed(m0, config)
+    for Sk in symmetries:
+        f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
+        yield differing_pixels(f0.depth, m0, f1.depth, m1, config), need
+
+
 def view_resolves(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: NDArray, intrinsics: CameraIntrinsics,
                   config: ResolvabilityConfig = ResolvabilityConfig()) -> tuple[bool, int]:
     """Does one view (the part at ``T_cam_obj`` on the table ``T_cam_table``, rendered noise-free by
     ``scene``, an :class:`~activepose_envs.object_scene.ObjectScene` of the part) tell every
     near-symmetry apart? Returns ``(resolves, fewest differing pixels over the symmetries)``; stops
     at the first symmetry it cannot tell apart."""
-    f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
-    z0 = f0.depth
-    need = _pixels_needed(m0, config)
     worst = np.iinfo(np.int64).max
-    for Sk in symmetries:
-        f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
-        n = differing_pixels(z0, m0, f1.depth, m1, config)
+    for n, need in _symmetry_counts(scene, T_cam_obj, T_cam_table, symmetries, intrinsics, config):
         worst = min(worst, n)
         if n < need:
             return False, worst
@@ -211,25 +217,30 @@ def view_separates(scene, T_cam_obj: NDArray, T_cam_table: NDArray, symmetries: 
                    ) -> NDArray[np.bool_]:
     """Which near-symmetries one view tells apart from the pose (:func:`view_resolves` for each
     of them, without stopping at the first it cannot): ``(S,)``."""
-    f0, m0 = scene.render(T_cam_obj, intrinsics, T_cam_table=T_cam_table, rgb=False)
-    need = _pixels_needed(m0, config)
-    out = np.zeros(len(symmetries), dtype=bool)
-    for k, Sk in enumerate(symmetries):
-        f1, m1 = scene.render(T_cam_obj @ Sk, intrinsics, T_cam_table=T_cam_table, rgb=False)
-        out[k] = differing_pixels(f0.depth, m0, f1.depth, m1, config) >= need
-    return out
+    return np.array([n >= need for n, need in _symmetry_counts(scene, T_cam_obj, T_cam_table, symmetries,
+                                                               intrinsics, config)], dtype=bool)
+
+
+def twin_tolerance(z: NDArray, config: ResolvabilityConfig = ResolvabilityConfig()) -> NDArray:
+    """The twin rule's depth tolerance at depth ``z`` (metres): ``max(depth_tol_m, tol_sigmas *
+    sigma_z(z))``, the D435 axial noise."""
+    return np.maximum(config.depth_tol_m, config.tol_sigmas * float(depth_rms_error_m(1.0)) * z ** 2)
+
+
+def differing_mask(z0: NDArray, m0: NDArray, z1: NDArray, m1: NDArray,
+                   config: ResolvabilityConfig = ResolvabilityConfig()) -> NDArray[np.bool_]:
+    """The pixels of either mask where two noise-free depth images of the same view differ by more
+    than :func:`twin_tolerance` at the farther of the two depths."""
+    return (np.abs(z0 - z1) > twin_tolerance(np.maximum(z0, z1), config)) & (m0 | m1)
 
 
 def differing_pixels(z0: NDArray, m0: NDArray, z1: NDArray, m1: NDArray,
                      config: ResolvabilityConfig = ResolvabilityConfig()) -> int:
-    """The twin rule's count: pixels of either mask where two noise-free depth images of the same
-    view differ by more than ``max(depth_tol_m, tol_sigmas * sigma_z(z))`` (the D435 axial noise)."""
-    z = np.maximum(z0, z1)
-    tol = np.maximum(config.depth_tol_m, config.tol_sigmas * float(depth_rms_error_m(1.0)) * z ** 2)
-    return int(((np.abs(z0 - z1) > tol) & (m0 | m1)).sum())
+    """The twin rule's count: how many pixels :func:`differing_mask` marks."""
+    return int(differing_mask(z0, m0, z1, m1, config).sum())
 
 
-def _pixels_needed(mask: NDArray, config: ResolvabilityConfig) -> float:
+def pixels_needed(mask: NDArray, config: ResolvabilityConfig = ResolvabilityConfig()) -> float:
     """The twin rule's threshold for a view whose part mask is ``mask``."""
     return max(config.min_pixels, config.min_fraction * max(int(mask.sum()), 1))
 
@@ -240,7 +251,7 @@ def separable_pairs(depths: NDArray, masks: NDArray, config: ResolvabilityConfig
     depth images ``(k, H, W)`` and masks of that view: ``[a, b]`` when they differ on at least
     ``max(min_pixels, min_fraction * mask of a)`` pixels (the diagonal is False)."""
     k = len(depths)
-    need = [_pixels_needed(m, config) for m in masks]
+    need = [pixels_needed(m, config) for m in masks]
     out = np.zeros((k, k), dtype=bool)
     for a in range(k):
         for b in range(a + 1, k):
@@ -391,6 +402,6 @@ def configuration_resolvable(rest: RestResolvability, T_world_obj: NDArray, T_re
     return False, n
 
 
-__all__ = ["differing_pixels", "separable_pairs", "ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
+__all__ = ["differing_mask", "differing_pixels", "pixels_needed", "twin_tolerance", "separable_pairs", "ResolvabilityConfig", "RestResolvability", "configuration_resolvable", "hemisphere_directions",
            "near_symmetries", "part_symmetries", "rest_resolvability", "rest_separability", "some_view_resolves",
            "view_resolves", "view_separates"]

@@ -588,17 +588,15 @@ class NBVAgent:
         this draw can change the posterior."""
         if not any(c.visible for c in candidates):
             return False
-        post = self.posterior
-        if not (self.config.stop_no_gain and post is not None and post.orbit_active and post.valid
-                and self.config.posterior_nbv):
+        cfg, post = self.config, self.posterior
+        if not (cfg.stop_no_gain and post is not None and post.orbit_active and post.valid and cfg.posterior_nbv):
             return True
         H = post.entropy
-        margin = self.config.no_gain_margin
+        margin = cfg.no_gain_margin
         if any(c.visible and c.entropy < H - margin for c in candidates):
             return True
         # a view the arm cannot reach from here (its joint path blocked) may be reachable after a
         # move: while one of those would tell a twin apart, moving on is worth it
-        cfg = self.config
         for c in candidates:
             if c.unseen == "path blocked" and self._imagination is not None:
                 pr = post.predict(self._imagination, c.T_base_cam, cfg.nbv_hypotheses, cfg.min_hypothesis_weight,

@@ -44,8 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from activepose_envs.depth_noise import depth_rms_error_m
-from activepose_envs.resolvability import ResolvabilityConfig, _pixels_needed
+from activepose_envs.resolvability import ResolvabilityConfig, differing_mask, pixels_needed, twin_tolerance
 
 
 @dataclass(frozen=True)
@@ -77,10 +76,6 @@ class OrbitEvidence:
     per_view: NDArray[np.float64]  # (k, n_views) each view's contribution
 
 
-def _tolerance(z: NDArray, config: ResolvabilityConfig) -> NDArray:
-    return np.maximum(config.depth_tol_m, config.tol_sigmas * float(depth_rms_error_m(1.0)) * z ** 2)
-
-
 def orbit_members(anchor: NDArray, symmetries: NDArray) -> NDArray[np.float64]:
     """``anchor @ S_k`` for the identity and every near-symmetry ``S_k`` (part frame), the anchor first."""
     A = np.asarray(anchor, dtype=float)
@@ -103,21 +98,21 @@ def view_log_evidence(z_obs: NDArray, Z: NDArray, M: NDArray, config: OrbitEvide
     if k < 2:
         return out
     valid = np.isfinite(z_obs) & (z_obs > 0)
-    tol = _tolerance(Z, tr)  # (k, h, w)
+    tol = twin_tolerance(Z, tr)  # (k, h, w)
     agree = valid[None] & (np.abs(z_obs[None] - Z) <= tol)
     occluder = valid & np.all(z_obs[None] < Z - tol, axis=0)
     usable = valid & ~occluder
     # pixels where some members differ beyond the tolerance, on some member's mask
-    differ = (np.ptp(Z, axis=0) > _tolerance(Z.max(axis=0), tr)) & M.any(axis=0) & usable
+    differ = (np.ptp(Z, axis=0) > twin_tolerance(Z.max(axis=0), tr)) & M.any(axis=0) & usable
     if not differ.any():
         return out
     counts = (agree & differ[None]).sum(axis=(1, 2))
     b = int(np.argmax(counts))
-    need = _pixels_needed(M[b], tr)
+    need = pixels_needed(M[b], tr)
     for j in range(k):
         if j == b:
             continue
-        pair = (np.abs(Z[b] - Z[j]) > _tolerance(np.maximum(Z[b], Z[j]), tr)) & (M[b] | M[j])
+        pair = differing_mask(Z[b], M[b], Z[j], M[j], tr)
         if int(pair.sum()) < need:  # the view cannot tell j from b (twin rule on the renders)
             continue
         px = pair & usable

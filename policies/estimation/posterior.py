@@ -193,7 +193,9 @@ class PosePosterior:
         self.views: list[PosteriorView] = []
         self.poses = np.zeros((0, 4, 4))  # T_base_obj
         self.scores = np.zeros((0, 0))  # (hypotheses, views); NaN where a view gives no evidence
-        self.offsets = np.zeros(0)  # per hypothesis, added to the combined score (orbit evidence)
+        #: per hypothesis, added to the combined score (orbit evidence); every change of ``poses``
+        #: (:meth:`_absorb`) sets it anew
+        self.offsets = np.zeros(0)
         self.orbit: OrbitEvidence | None = None  # the last orbit evaluated (inspection)
         self.n_lost = 0  # views that gave no evidence
 
@@ -218,10 +220,7 @@ class PosePosterior:
         ``softmax(total_scores / T)``."""
         if self.scores.size == 0:
             return np.zeros(len(self.poses))
-        return self._combine(self.scores) + self._offsets()
-
-    def _offsets(self) -> NDArray[np.float64]:
-        return self.offsets if len(self.offsets) == len(self.poses) else np.zeros(len(self.poses))
+        return self._combine(self.scores) + self.offsets
 
     def _combine(self, S: NDArray) -> NDArray[np.float64]:
         total = np.nansum(S, axis=1)
@@ -399,7 +398,7 @@ class PosePosterior:
         """The weights the posterior would have with one more view scoring the hypotheses ``scores``."""
         s = np.asarray(scores, dtype=float)[:, None]
         S = np.hstack([self.scores, s]) if self.scores.size else s
-        return softmax_weights(self._combine(S) + self._offsets(), self.temperature)
+        return softmax_weights(self._combine(S) + self.offsets, self.temperature)
 
     def predict(self, imagination, T_base_cam: NDArray, k: int = 3, min_ratio: float = 0.1,
                 truths: str = "posterior", model: str = "score") -> Prediction:
@@ -426,7 +425,7 @@ class PosePosterior:
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         views = [imagination.imagine(T_base_cam, self.poses[i]) for i in idx]
         if self.orbit_active:
-            return self._predict_orbit(imagination, T_base_cam, idx, wt, views, min_ratio, truths)
+            return self._predict_orbit(imagination, T_base_cam, idx, wt, views, truths)
         if model == "twin":
             return self._predict_twin(imagination, T_base_cam, idx, wt, views)
         P = invert(T_base_cam) @ self.poses  # every hypothesis in the candidate camera
@@ -472,7 +471,7 @@ class PosePosterior:
         return Prediction(float(np.dot(wt, H)), H, wt, vis, views)
 
     def _predict_orbit(self, imagination, T_base_cam: NDArray, idx: NDArray, wt: NDArray, views: list,
-                       min_ratio: float, truths: str) -> Prediction:
+                       truths: str) -> Prediction:
         """The look-ahead with orbit evidence: the evidence a view adds is the twin rule's (a view
         tells two members apart when their noise-free depths differ on enough pixels), so under each
         hypothesis that still carries weight (>= :data:`ORBIT_LOOKAHEAD_MIN_WEIGHT` x the best; all
